@@ -1,0 +1,114 @@
+"""Command line: ``colporf refine`` and ``colporf evaluate``. Options -> config -> library call."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from . import ColporfError, __version__, logger
+from .config import apply_overrides, confs
+
+PathArg = click.Path(path_type=Path)
+
+
+def run_guarded(fn, verbose: bool) -> None:
+    """One clear line and a non-zero exit for every failure; a traceback only with --verbose."""
+    try:
+        fn()
+    except ColporfError as e:
+        click.echo(f"colporf: error: {e}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        click.echo("colporf: interrupted; nothing was written", err=True)
+        sys.exit(130)
+    except Exception as e:  # a bug, not bad input: still one line unless asked for more
+        if verbose:
+            traceback.print_exc()
+        click.echo(f"colporf: internal error: {type(e).__name__}: {e} (rerun with --verbose for details)", err=True)
+        sys.exit(2)
+
+
+def setup_logging(quiet: bool, verbose: bool) -> None:
+    level = logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("[colporf] %(message)s"))
+    logger.handlers[:] = [handler]
+    logger.setLevel(level)
+
+
+@click.group()
+@click.version_option(__version__)
+def main() -> None:
+    """Refine COLMAP camera poses with PoRF (ICLR 2024)."""
+
+
+@main.command()
+@click.argument("sparse_dir", type=PathArg)
+@click.argument("images_dir", type=PathArg)
+@click.option("-o", "--output", "out_dir", type=PathArg, required=True, help="Folder for the refined model.")
+@click.option("--database", type=PathArg, help="COLMAP database (default: ../../database.db or ../database.db).")
+@click.option("--preset", type=click.Choice(list(confs)), default="default", show_default=True,
+              help="'paper' uses the NeuS MLP field of the paper (slow; for comparisons).")
+@click.option("--iters", type=click.IntRange(min=1), help="Training iterations (default from the preset).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--pose-model", type=click.Choice(["porf", "per-frame"]), default="porf", show_default=True)
+@click.option("--refine-intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="focal-pp",
+              show_default=True, help="Which camera parameters are refined with the poses.")
+@click.option("--no-epipolar", is_flag=True, help="Drop the epipolar loss (rendering only).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Any setting, e.g. --set render.rays=1024 --set loss.threshold=10.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT_DIR if it exists (only once the new one is complete).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
+def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None, preset: str,
+           iters: int | None, device: str, pose_model: str, refine_intrinsics: str, no_epipolar: bool, seed: int,
+           overrides: tuple[str, ...], overwrite: bool, quiet: bool, verbose: bool) -> None:
+    """Refine the model in SPARSE_DIR (images in IMAGES_DIR) into OUT_DIR."""
+    setup_logging(quiet, verbose)
+
+    def job() -> None:
+        from .refine import main as refine_main  # torch import only once the arguments are fine
+
+        conf = confs[preset]()
+        conf.device, conf.seed = device, seed
+        conf.pose.model = pose_model
+        conf.intrinsics.mode = refine_intrinsics
+        if iters is not None:
+            conf.iters = iters
+        if no_epipolar:
+            conf.loss.epipolar = 0.0
+        apply_overrides(conf, list(overrides))
+        refine_main(conf, sparse_dir, images_dir, out_dir, database=database, overwrite=overwrite,
+                    show_progress=not quiet)
+        click.echo(f"colporf: refined model written to {out_dir} (report: {out_dir / 'report.json'})")
+
+    run_guarded(job, verbose)
+
+
+@main.command()
+@click.argument("model", type=PathArg)
+@click.argument("reference", type=PathArg)
+@click.option("--json", "as_json", is_flag=True, help="Print the full result as JSON.")
+def evaluate(model: Path, reference: Path, as_json: bool) -> None:
+    """Pose errors of MODEL against REFERENCE after Sim(3) alignment on camera centres."""
+
+    def job() -> None:
+        from .evaluate import evaluate_paths
+
+        res = evaluate_paths(model, reference)
+        if as_json:
+            click.echo(json.dumps(res, indent=1))
+            return
+        for row in res["per_image"]:
+            click.echo(f"{row['name']:>30s}  rot {row['rotation_deg']:8.4f} deg  centre {row['centre']:.6g}")
+        r, c = res["rotation_deg"], res["centre"]
+        click.echo(f"{res['num_images']} images: rotation mean {r['mean']:.4f} / median {r['median']:.4f} deg, "
+                   f"centre mean {c['mean']:.6g} / median {c['median']:.6g}")
+
+    run_guarded(job, verbose=False)

@@ -1,0 +1,130 @@
+"""Every setting of a refinement, grouped by the part that reads it, with named presets.
+
+``confs`` holds the presets: ``default`` (fast dense-grid field) and ``paper`` (the NeuS MLP
+field with the paper's sample counts, for comparisons). ``apply_overrides`` takes
+``--set section.key=value`` strings and checks their types.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from . import ColporfError
+
+
+@dataclass
+class PoseConfig:
+    model: Literal["porf", "per-frame"] = "porf"  # shared MLP residual field, or free per-image residuals
+    hidden: int = 256  # PoRF MLP width (paper: 256)
+    layers: int = 2  # PoRF hidden layers after the input layer (paper: 2)
+    alpha: float = 0.01  # output scale of the residual (paper: 0.01)
+    lr: float = 5e-3  # Adam learning rate of the pose parameters, cosine-decayed (paper: 5e-4, constant)
+
+
+@dataclass
+class IntrinsicsConfig:
+    mode: Literal["none", "focal-pp", "all"] = "focal-pp"  # what of each COLMAP camera is refined
+    max_focal: float = 0.03  # bound on the relative focal change (tanh-limited)
+    max_pp: float = 0.04  # bound on the principal point shift, fraction of the shorter image side
+    max_dist: float = 0.05  # bound on the change of each distortion parameter ('all' only)
+    prior: float = 1e-3  # weight of the quadratic prior pulling the residual towards zero
+    lr: float = 1e-3  # Adam learning rate of the (unit-less, pre-tanh) residual
+    start: float = 0.25  # fraction of the iterations before intrinsics move (geometry first)
+
+
+@dataclass
+class FieldConfig:
+    kind: Literal["grid", "mlp"] = "grid"  # dense multi-resolution grid, or the paper's NeuS MLP
+    resolutions: tuple[int, ...] = (32, 64, 128)  # grid levels over the contracted cube [-2, 2]^3
+    channels: int = 4  # features per grid level
+    hidden: int = 64  # width of the small SDF and colour heads of the grid field
+    geo_features: int = 15  # geometry feature passed from the SDF to the colour head
+    coarse_to_fine: tuple[float, float] = (0.05, 0.5)  # progress span over which finer levels fade in
+    sphere_radius: float = 0.5  # SDF initialised as a sphere of this radius (NeuS geometric init)
+    init_variance: float = 0.3  # inv_s = exp(10 v) at start (NeuS)
+    lr: float = 1e-2  # Adam learning rate of the grid (and heads) / MLP field
+    mlp_layers: int = 8  # paper SDF MLP depth
+    mlp_hidden: int = 256  # paper SDF MLP width
+    mlp_freqs: int = 6  # positional encoding frequencies of the paper SDF MLP
+    colour_layers: int = 4  # paper colour MLP depth
+    colour_hidden: int = 256  # paper colour MLP width
+
+
+@dataclass
+class RenderConfig:
+    rays: int = 512  # rays per iteration, drawn from several images
+    images_per_batch: int = 8  # images the rays are drawn from
+    samples: int = 48  # stratified samples inside the unit sphere
+    samples_outside: int = 16  # samples outside it, uniform in inverse depth (contracted region)
+    far: float = 100.0  # farthest sample, in normalised units
+    eikonal_points: int = 1024  # points for the eikonal term per iteration
+    fd_eps: float = 2e-3  # finite-difference step for SDF gradients (contracted units)
+
+
+@dataclass
+class LossConfig:
+    colour: float = 1.0  # L1 colour weight
+    eikonal: float = 0.1  # eikonal weight (paper: 0.1)
+    epipolar: float = 0.1  # epipolar weight (paper: 0.1); 0 disables the term
+    threshold: float = 20.0  # Sampson inlier threshold in pixels (paper: 20)
+    pairs: int = 128  # image pairs per iteration (paper: 20; more is cheap and steadies PoRF)
+    matches: int = 256  # matches drawn per pair, with replacement (paper: up to 5000)
+
+
+@dataclass
+class RefineConfig:
+    iters: int = 2000  # training iterations
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    warmup: int = 100  # field learning-rate warm-up iterations
+    log_every: int = 25  # loss history period
+    pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
+    intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def paper() -> RefineConfig:
+    """The paper-faithful configuration: NeuS MLP field, 64 + 64 samples + 32 outside, lr 5e-4."""
+    conf = RefineConfig()
+    conf.field = FieldConfig(kind="mlp", lr=5e-4)
+    conf.render = RenderConfig(samples=128, samples_outside=32, images_per_batch=1)
+    conf.warmup = 500
+    return conf
+
+
+confs = {"default": RefineConfig, "paper": paper}
+
+
+def apply_overrides(conf: RefineConfig, items: list[str]) -> RefineConfig:
+    """Apply ``section.key=value`` (or ``key=value`` for top-level fields), typed like the default."""
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ColporfError(f"--set {item!r}: expected KEY=VALUE")
+        *path, name = key.strip().split(".")
+        target: Any = conf
+        for part in path:
+            target = getattr(target, part, None)
+            if not dataclasses.is_dataclass(target):
+                raise ColporfError(f"--set {item!r}: unknown section {part!r}")
+        if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+            raise ColporfError(f"--set {item!r}: unknown setting {key!r}")
+        current = getattr(target, name)
+        try:
+            if isinstance(current, bool):
+                value: Any = {"true": True, "false": False, "1": True, "0": False}[raw.lower()]
+            elif isinstance(current, tuple):
+                value = tuple(type(current[0])(v) for v in raw.split(","))
+            else:
+                value = type(current)(raw)
+        except (ValueError, KeyError):
+            raise ColporfError(f"--set {item!r}: {raw!r} is not a valid {type(current).__name__}") from None
+        setattr(target, name, value)
+    return conf

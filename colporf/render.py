@@ -1,0 +1,107 @@
+"""Rays from refined cameras, samples along them, and NeuS volume rendering of the SDF.
+
+Sampling: stratified inside the unit sphere (where the object is), then uniform in inverse
+depth out to ``far``; every point goes through the mip-NeRF 360 contraction, so one field
+holds object and background and no masks are needed. Opacity uses the discrete NeuS form
+alpha_i = max((Phi(s f_i) - Phi(s f_{i+1})) / Phi(s f_i), 0) on SDF values at the sample
+points, which needs no normals; the transmittance left after the last sample takes the
+colour of the last sample (an opaque far shell).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .config import RenderConfig
+from .fields.sdf import SceneField
+from .geometry import contract, undistorted_normalised
+from .scene import Scene
+
+
+@dataclass
+class RayBatch:
+    origins: Tensor  # [R x 3]
+    dirs: Tensor  # [R x 3] unit
+    rgb: Tensor  # [R x 3] target colours
+    image: Tensor  # [R] image index
+
+
+def pixel_rays(scene: Scene, image: Tensor, pix: Tensor, R: Tensor, C: Tensor, f: Tensor, c: Tensor,
+               dk: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """World rays (origins, unit dirs) [R x 3] for flat pixel indices ``pix`` of images ``image``."""
+    cam_of_ray = scene.cam_index[image]
+    x = torch.empty(len(pix), 2, device=pix.device)
+    for k, cam in enumerate(scene.cameras):  # a handful of cameras at most
+        sel = (cam_of_ray == k).nonzero()[:, 0]
+        if not len(sel):
+            continue
+        p = pix[sel]
+        uv = torch.stack([p % cam.width, torch.div(p, cam.width, rounding_mode="floor")], -1).float() + 0.5
+        t = cam.pixels
+        x[sel] = undistorted_normalised(t.x0[p], t.Gy[p], t.Gk[p], uv, f[k], c[k], cam.f0, cam.c0, dk[k])
+    d_cam = torch.cat([x, torch.ones_like(x[:, :1])], dim=-1)
+    dirs = F.normalize((R[image] @ d_cam[..., None])[..., 0], dim=-1)
+    return C[image], dirs
+
+
+def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: list[Tensor],
+                conf: RenderConfig, gen: torch.Generator) -> RayBatch:
+    """``conf.rays`` random pixels from ``conf.images_per_batch`` random images."""
+    dev = scene.rgb.device
+    n_img = min(conf.images_per_batch, scene.num_images)
+    images = torch.randperm(scene.num_images, generator=gen, device=dev)[:n_img]
+    image = images.repeat_interleave(conf.rays // n_img)
+    sizes = torch.tensor([cam.width * cam.height for cam in scene.cameras], device=dev)[scene.cam_index[image]]
+    pix = (torch.rand(len(image), generator=gen, device=dev) * sizes).long()
+    origins, dirs = pixel_rays(scene, image, pix, R, C, f, c, dk)
+    return RayBatch(origins, dirs, scene.rgb[scene.pix_offset[image] + pix], image)
+
+
+def sample_depths(origins: Tensor, dirs: Tensor, conf: RenderConfig, gen: torch.Generator | None) -> Tensor:
+    """Sample boundaries t [R x (n_in + n_out + 1)], stratified when ``gen`` is given."""
+    near = 0.05
+    b = (origins * dirs).sum(-1)
+    disc = b * b - (origins.square().sum(-1) - 1)
+    root = disc.clamp_min(0).sqrt()
+    t_out = torch.where(disc > 0, (-b + root).clamp_min(near + 1e-3), torch.full_like(b, near + 1e-3))
+    t_in = torch.minimum((-b - root).clamp_min(near), t_out - 1e-3)
+    n_in, n_out = conf.samples, conf.samples_outside
+    s = torch.linspace(0, 1, n_in + n_out + 1, device=origins.device).expand(len(origins), -1)
+    if gen is not None:
+        jitter = torch.rand(s.shape, generator=gen, device=origins.device) - 0.5
+        s = (s + jitter / (n_in + n_out)).clamp(0, 1)
+    split = n_in / (n_in + n_out)
+    u_in = (s / split).clamp(max=1)
+    t_lin = t_in[:, None] + u_in * (t_out - t_in)[:, None]
+    u_out = ((s - split) / (1 - split)).clamp(min=0)
+    inv = 1 / t_out[:, None] * (1 - u_out) + 1 / conf.far * u_out  # linear in inverse depth
+    t = torch.where(s <= split, t_lin, 1 / inv)
+    return torch.sort(t, dim=-1).values
+
+
+def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
+           gen: torch.Generator | None = None) -> dict[str, Tensor]:
+    """Volume-render rays.
+
+    Returns ``rgb`` [R x 3], ``weights`` [R x S], ``depth`` [R] (normalised units) and
+    ``points`` [R*S x 3] (contracted sample positions, for the eikonal term).
+    """
+    t = sample_depths(origins, dirs, conf, gen)  # [R x S+1]
+    n_rays, n_pts = t.shape
+    y = contract(origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
+    sdf, feat = field.sdf(y)
+    sdf = sdf.view(n_rays, n_pts)
+    inv_s = field.inv_s()
+    cdf = torch.sigmoid(sdf * inv_s)
+    alpha = ((cdf[:, :-1] - cdf[:, 1:]) / (cdf[:, :-1] + 1e-6)).clamp(0, 1)
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-7], -1), -1)
+    weights = alpha * trans[:, :-1]
+    colour = field.colour(feat, y, dirs[:, None].expand(-1, n_pts, -1).reshape(-1, 3)).view(n_rays, n_pts, 3)
+    rgb = (weights[..., None] * colour[:, :-1]).sum(1) + trans[:, -1:] * colour[:, -1]
+    mid = 0.5 * (t[:, :-1] + t[:, 1:])
+    depth = (weights * mid).sum(1) + trans[:, -1] * t[:, -1]
+    return {"rgb": rgb, "weights": weights, "depth": depth, "points": y}

@@ -1,0 +1,95 @@
+"""The optimisation loop: optimisers and schedules per parameter group, progress, NaN guard."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import ColporfError
+from .config import RefineConfig
+from .geometry import rotation_angle_deg
+from .model import PoRFModel
+
+
+@dataclass
+class TrainResult:
+    """What training produced: refined normalised poses and intrinsics, and its history."""
+
+    R: np.ndarray  # [N x 3 x 3] camera-to-world, normalised frame
+    C: np.ndarray  # [N x 3]
+    focal: np.ndarray  # [num cameras x 2]
+    pp: np.ndarray  # [num cameras x 2]
+    dist_delta: list[np.ndarray]  # per camera, change of the distortion parameters
+    history: list[dict[str, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def cosine(progress: float, floor: float = 0.05) -> float:
+    return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+
+
+def lr_factor(group: str, it: int, conf: RefineConfig) -> float:
+    """Field: linear warm-up, then cosine to 0.05x (NeuS). Pose: cosine to 0.05x, which the
+    paper's constant rate does not need over 50k iterations but a short run does, to stop
+    Adam's jitter at the end. Intrinsics: zero until ``intrinsics.start``, then cosine."""
+    progress = it / max(conf.iters - 1, 1)
+    if group == "field":
+        if it < conf.warmup:
+            return (it + 1) / conf.warmup
+        return cosine((it - conf.warmup) / max(conf.iters - conf.warmup, 1))
+    if group == "intrinsics":
+        start = conf.intrinsics.start
+        return 0.0 if progress < start else cosine((progress - start) / max(1 - start, 1e-9))
+    return cosine(progress)
+
+
+def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
+    """Run ``conf.iters`` iterations; raise ColporfError on a non-finite loss (nothing is written)."""
+    dev = model.scene.rgb.device
+    gen = torch.Generator(device=dev)
+    gen.manual_seed(conf.seed)
+    lrs = {"field": conf.field.lr, "pose": conf.pose.lr, "intrinsics": conf.intrinsics.lr}
+    groups = model.param_groups()
+    opt = torch.optim.Adam([{"params": p, "lr": lrs[g], "name": g} for g, p in groups.items()], eps=1e-15,
+                           foreach=True)
+    R0 = model.scene.R0.detach().cpu().numpy()
+    C0 = model.scene.C0.detach().cpu().numpy()
+    history: list[dict[str, float]] = []
+    start = time.perf_counter()
+    bar = tqdm(range(conf.iters), desc="refine", disable=not show_progress, dynamic_ncols=True, mininterval=0.5)
+    for it in bar:
+        model.field.set_progress(it / max(conf.iters - 1, 1))
+        for g in opt.param_groups:
+            g["lr"] = lrs[g["name"]] * lr_factor(g["name"], it, conf)
+        terms = model(gen)
+        if not torch.isfinite(terms["total"]):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+            raise ColporfError(f"training diverged: non-finite loss ({', '.join(bad)}) at iteration {it}")
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        opt.step()
+        if it % conf.log_every == 0 or it == conf.iters - 1:
+            with torch.no_grad():
+                R, C = (t.cpu().numpy() for t in model.pose())
+            rec = {k: float(v.detach()) for k, v in terms.items()}
+            rec.update(iteration=it, seconds=time.perf_counter() - start, inv_s=float(model.field.inv_s()),
+                       mean_rotation_update_deg=float(rotation_angle_deg(R0, R).mean()),
+                       mean_centre_update=float(np.linalg.norm(C - C0, axis=1).mean()))
+            history.append(rec)
+            bar.set_postfix(colour=f"{rec['colour']:.4f}", epi=f"{rec['epipolar']:.2f}",
+                            inl=f"{rec['inlier_rate']:.2f}", drot=f"{rec['mean_rotation_update_deg']:.3f}deg")
+    bar.close()
+    with torch.no_grad():
+        R, C = model.pose()
+        f, c, dk = model.intrinsics()
+    return TrainResult(
+        R=R.double().cpu().numpy(), C=C.double().cpu().numpy(),
+        focal=f.double().cpu().numpy(), pp=c.double().cpu().numpy(),
+        dist_delta=[k.double().cpu().numpy() for k in dk],
+        history=history, seconds=time.perf_counter() - start,
+    )

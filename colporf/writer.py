@@ -1,0 +1,85 @@
+"""Back to COLMAP: undo the normalisation, align onto the input, set poses/intrinsics, triangulate.
+
+The refined model keeps every camera id/model, image id/name and rig/frame of the input;
+only poses, the refined camera parameters and the 3D points (re-triangulated with the
+refined poses held fixed) change.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import ColporfError
+from .scene import Normalisation
+
+
+def sim3_apply(sim: pycolmap.Sim3d, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Transform camera-to-world poses (R [N x 3 x 3], C [N x 3]) by a similarity."""
+    Rs = sim.rotation.matrix()
+    return Rs @ R, sim.scale * C @ Rs.T + sim.translation
+
+
+def align_centres(src: np.ndarray, tgt: np.ndarray, robust: bool) -> pycolmap.Sim3d:
+    """tgt_from_src on camera centres: Umeyama, or LO-RANSAC at 2% of the scene extent.
+
+    Fewer than 3 cameras do not fix a similarity: identity then.
+    """
+    if len(src) < 3:
+        return pycolmap.Sim3d()
+    sim = None
+    if robust:
+        opts = pycolmap.RANSACOptions()
+        opts.max_error = 0.02 * float(np.linalg.norm(tgt - tgt.mean(0), axis=1).mean()) + 1e-12
+        opts.random_seed = 0
+        sim = pycolmap.estimate_sim3d_robust(src, tgt, opts)
+        sim = sim["tgt_from_src"] if isinstance(sim, dict) else sim
+    if sim is None:
+        sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        raise ColporfError("cannot align the refined cameras onto the input ones (degenerate centres)")
+    return sim
+
+
+def refined_camera(cam: pycolmap.Camera, focal: np.ndarray, pp: np.ndarray, dist_delta: np.ndarray) -> pycolmap.Camera:
+    """A copy of ``cam`` with refined focal length(s), principal point and distortion."""
+    out = pycolmap.Camera(cam.todict())
+    params = np.array(cam.params, dtype=np.float64)
+    f_idx = list(cam.focal_length_idxs())
+    params[f_idx] = focal.mean() if len(f_idx) == 1 else focal
+    params[list(cam.principal_point_idxs())] = pp
+    if len(dist_delta):
+        params[list(cam.extra_params_idxs())] += dist_delta
+    out.params = params
+    return out
+
+
+def updated_model(rec: pycolmap.Reconstruction, image_ids: list[int], R_c2w: np.ndarray, C: np.ndarray,
+                  cameras: dict[int, pycolmap.Camera]) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with new world poses for ``image_ids`` and the given cameras, no points."""
+    out = pycolmap.Reconstruction(rec)
+    for cam_id, cam in cameras.items():
+        out.cameras[cam_id].params = cam.params
+    for image_id, R, c in zip(image_ids, R_c2w, C):
+        image = out.images[image_id]
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R.T), -R.T @ c)
+        out.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
+    for point_id in list(out.point3D_ids()):
+        out.delete_point3D(point_id)
+    return out
+
+
+def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path) -> pycolmap.Reconstruction:
+    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator)."""
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        return pycolmap.triangulate_points(rec, str(database), str(images_dir), str(work), clear_points=True)
+    except Exception as e:
+        raise ColporfError(f"point triangulation failed: {e}") from None
+
+
+def to_world(norm: Normalisation, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised camera-to-world poses back into the input's world frame (exact inverse)."""
+    return R.copy(), norm.to_world(C)
