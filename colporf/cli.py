@@ -39,6 +39,9 @@ def setup_logging(quiet: bool, verbose: bool) -> None:
     handler.setFormatter(logging.Formatter("[colporf] %(message)s"))
     logger.handlers[:] = [handler]
     logger.setLevel(level)
+    import pycolmap  # COLMAP's own (glog) chatter: errors only, unless --verbose
+
+    pycolmap.logging.minloglevel = pycolmap.logging.INFO if verbose else pycolmap.logging.ERROR
 
 
 @click.group()

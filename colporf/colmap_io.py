@@ -6,6 +6,7 @@ the file and the problem; nothing here writes to the inputs.
 
 from __future__ import annotations
 
+import shutil
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,28 +92,40 @@ def find_database(sparse_dir: Path, database: Path | None) -> Path:
     )
 
 
-def check_database(path: Path) -> None:
-    """Fail early, without creating or touching the file, unless it is a COLMAP database."""
+def private_database_copy(path: Path, work: Path) -> Path:
+    """Copy a COLMAP database (with its WAL file, if any) into ``work`` and check it there.
+
+    The original is never opened by SQLite: even a read-only connection to a WAL-mode
+    database creates -shm/-wal files beside it, and pycolmap upgrades old schemas on open.
+    """
     if not path.is_file():
         raise ColporfError(f"database {path} does not exist")
+    with open(path, "rb") as f:
+        if f.read(16) != b"SQLite format 3\x00":
+            raise ColporfError(f"database {path} is not an SQLite file")
+    copy = work / "database.db"
+    shutil.copyfile(path, copy)
+    wal = path.with_name(path.name + "-wal")
+    if wal.is_file():  # committed pages not yet checkpointed into the main file
+        shutil.copyfile(wal, work / "database.db-wal")
     try:
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as con:
+        with sqlite3.connect(copy) as con:
             tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     except sqlite3.DatabaseError as e:
-        raise ColporfError(f"database {path} is not an SQLite file ({e})") from None
+        raise ColporfError(f"database {path} is not a readable SQLite file ({e})") from None
     missing = {"cameras", "images", "keypoints", "two_view_geometries"} - tables
     if missing:
         raise ColporfError(f"{path} is not a COLMAP database (missing tables: {', '.join(sorted(missing))})")
+    return copy
 
 
 def read_matches(database: Path, rec: pycolmap.Reconstruction, min_inliers: int = 15) -> list[PairMatches]:
     """Verified inlier matches between registered images, read from a COLMAP database.
 
-    The database must be a private copy: pycolmap upgrades older schemas on open.
-    Database image ids are mapped onto the model by image name, so a model whose ids were
-    renumbered still finds its matches.
+    The database must be a private copy (``private_database_copy``): pycolmap upgrades older
+    schemas on open. Database image ids are mapped onto the model by image name, so a model
+    whose ids were renumbered still finds its matches.
     """
-    check_database(database)
     try:
         db = pycolmap.Database.open(str(database))
         try:

@@ -75,7 +75,7 @@ class LossConfig:
 
 @dataclass
 class RefineConfig:
-    iters: int = 2000  # training iterations
+    iters: int = 1000  # training iterations
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations

@@ -21,7 +21,7 @@ import pycolmap
 import torch
 
 from . import ColporfError, __version__, logger
-from .colmap_io import Project, check_database, find_database, load_project, model_format, read_model
+from .colmap_io import Project, find_database, load_project, model_format, private_database_copy, read_model
 from .config import RefineConfig
 from .geometry import rotation_angle_deg
 from .model import PoRFModel
@@ -58,15 +58,13 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     check_output(out_dir, [sparse_dir, images_dir, database], overwrite)
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
-    check_database(database)
     device = pick_device(conf.device)
     torch.manual_seed(conf.seed)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.colporf-", dir=out_dir.parent))
     try:
-        db_copy = staging / "work" / "database.db"
-        db_copy.parent.mkdir()
-        shutil.copyfile(database, db_copy)
+        (staging / "work").mkdir()
+        db_copy = private_database_copy(database, staging / "work")
         project = load_project(rec, images_dir, db_copy, with_distortion=conf.intrinsics.mode == "all")
         scene = build_scene(project).to(device)
         t_load = time.perf_counter() - t0

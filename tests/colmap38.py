@@ -20,12 +20,9 @@ import re
 import shutil
 import subprocess
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import pytest
-
-if TYPE_CHECKING:
-    import numpy as np
 
 __all__ = [
     "Colmap38Error",
@@ -36,8 +33,6 @@ __all__ = [
     "model_analyzer",
     "parse_model_analyzer",
     "image_undistorter",
-    "synthetic_images",
-    "synthetic_cam_from_world",
 ]
 
 COLMAP = "colmap"
@@ -213,111 +208,3 @@ def image_undistorter(images: Path, model: Path, out: Path, timeout: float = 300
     )
     if not (out / "sparse" / "images.bin").is_file() or not (out / "images").is_dir():
         raise Colmap38Error(f"image_undistorter wrote no sparse/ or images/ under {out}")
-
-
-def synthetic_cam_from_world(n: int = 12) -> list[tuple["np.ndarray", "np.ndarray"]]:
-    """Ground-truth poses of :func:`synthetic_images`: ``[(R, t), ...]``.
-
-    ``x_cam = R @ x_world + t`` in COLMAP's convention (x right, y down,
-    z forward), one per image ``img_000.png`` ... in order.  World frame: z up,
-    scene centred at the origin.  COLMAP's reconstruction matches these only up
-    to a similarity transform (scale/rotation/translation).
-    """
-    import numpy as np
-
-    poses = []
-    for k in range(n):
-        a = np.deg2rad(-60 + 120 * k / max(n - 1, 1))
-        C = np.array([4.5 * np.cos(a), 4.5 * np.sin(a), 1.2])
-        fwd = -C / np.linalg.norm(C)
-        right = np.cross(fwd, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(fwd, right)
-        R = np.stack([right, down, fwd])
-        poses.append((R, -R @ C))
-    return poses
-
-
-def synthetic_images(out: Path, n: int = 12, width: int = 320, height: int = 240,
-                     focal: float = 280.0, supersample: int = 2) -> list[Path]:
-    """Render ``n`` PNGs of a textured scene that COLMAP 3.8 reconstructs.
-
-    The scene is a unit sphere at the origin, a box beside it and a ground
-    plane z=-1 (|x|,|y|<4), all with a 3-D colour value-noise texture, seen by
-    pinhole cameras (principal point at the centre, no distortion) on a 120°
-    arc of radius 4.5 at height 1.2, looking at the origin.  Deterministic.
-    With the defaults COLMAP registers all 12 images (~1.5k points, ~0.2 px).
-    Returns the written paths, ``out/img_000.png`` ...
-    """
-    import cv2
-    import numpy as np
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ss = max(int(supersample), 1)
-    W, H, F = width * ss, height * ss, focal * ss
-    rng = np.random.default_rng(0)
-    G = 64
-    grid = rng.random((G, G, G, 3)).astype(np.float32)
-
-    def noise(p: np.ndarray, scale: float) -> np.ndarray:
-        q = p * scale
-        i = np.floor(q).astype(np.int64)
-        f = q - i
-        f = f * f * (3 - 2 * f)
-        acc = np.zeros((p.shape[0], 3), np.float64)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                         * (f[:, 2] if dz else 1 - f[:, 2]))
-                    acc += w[:, None] * grid[(i[:, 0] + dx) % G, (i[:, 1] + dy) % G,
-                                             (i[:, 2] + dz) % G]
-        return acc
-
-    def texture(p: np.ndarray) -> np.ndarray:
-        c = 0.5 * noise(p, 4.0) + 0.3 * noise(p + 17.3, 9.0) + 0.2 * noise(p + 5.1, 20.0)
-        return np.clip((c - 0.5) * 2.5 + 0.5, 0, 1)
-
-    def intersect(o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        t = np.full(d.shape[0], np.inf)
-        b = d @ o
-        disc = b * b - (o @ o - 1.0)
-        ok = disc > 0
-        ts = -b - np.sqrt(np.where(ok, disc, 0))
-        ok &= ts > 0
-        t = np.where(ok & (ts < t), ts, t)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tp = (-1.0 - o[2]) / d[:, 2]
-        okp = (tp > 0) & np.isfinite(tp)
-        pp = o + d * np.where(okp, tp, 0)[:, None]
-        okp &= (np.abs(pp[:, 0]) < 4) & (np.abs(pp[:, 1]) < 4)
-        t = np.where(okp & (tp < t), tp, t)
-        lo, hi = np.array([1.2, -0.4, -1.0]), np.array([2.0, 0.4, 0.2])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (lo - o) / d, (hi - o) / d
-        tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
-        okb = (tmax >= tmin) & (tmin > 0)
-        return np.where(okb & (tmin < t), tmin, t)
-
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    x = ((u - W / 2) / F).reshape(-1, 1)
-    y = ((v - H / 2) / F).reshape(-1, 1)
-    paths: list[Path] = []
-    for k, (R, tvec) in enumerate(synthetic_cam_from_world(n)):
-        C = -R.T @ tvec
-        right, down, fwd = R
-        d = x * right + y * down + fwd
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        t = intersect(C, d)
-        hit = np.isfinite(t)
-        img = np.full((H * W, 3), 0.8)
-        img[hit] = texture(C + d[hit] * t[hit, None])
-        img8 = (img.reshape(H, W, 3) * 255).astype(np.uint8)
-        if ss > 1:
-            img8 = cv2.resize(img8, (width, height), interpolation=cv2.INTER_AREA)
-        p = out / f"img_{k:03d}.png"
-        cv2.imwrite(str(p), img8)
-        paths.append(p)
-    return paths

@@ -1,0 +1,54 @@
+"""Shared fixtures: a perturbed copy of the bundled scene, and one default refine of it."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pycolmap
+import pytest
+from click.testing import CliRunner, Result
+
+from colporf.cli import main
+from colporf.evaluate import perturb
+
+BUNDLED = Path(__file__).resolve().parents[1] / "examples" / "scene"
+PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED = 1.0, 0.01, 0
+
+
+def run_cli(*args: str) -> Result:
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def copy_project(dst: Path) -> Path:
+    """The bundled COLMAP project (database.db, images/, sparse/0) copied to ``dst``."""
+    dst.mkdir(parents=True)
+    shutil.copyfile(BUNDLED / "database.db", dst / "database.db")
+    shutil.copytree(BUNDLED / "images", dst / "images")
+    shutil.copytree(BUNDLED / "sparse", dst / "sparse")
+    return dst
+
+
+@pytest.fixture(scope="session")
+def perturbed_project(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bundled project with its SfM poses disturbed by 1 deg / 1% of the camera spread (seeded)."""
+    root = copy_project(tmp_path_factory.mktemp("perturbed") / "project")
+    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    perturb(rec, PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED).write_binary(str(root / "sparse" / "0"))
+    return root
+
+
+@pytest.fixture(scope="session")
+def default_refine(perturbed_project: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One `colporf refine` of the perturbed project with the CPU defaults, via the CLI."""
+    before = tree_hashes(perturbed_project)
+    out = tmp_path_factory.mktemp("refined") / "out"
+    result = run_cli("refine", perturbed_project / "sparse" / "0", perturbed_project / "images", "-o", out,
+                     "--device", "cpu", "-q")
+    return {"result": result, "out": out, "project": perturbed_project, "hashes_before": before}

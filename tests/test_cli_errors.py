@@ -1,0 +1,136 @@
+"""Every bad input: one clear error line, a non-zero exit, no traceback, no output folder."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import pycolmap
+import pytest
+
+from conftest import copy_project, run_cli
+
+
+def missing_model(p: Path) -> list[str]:
+    return [str(p / "sparse" / "7")]
+
+
+def empty_model(p: Path) -> list[str]:
+    (p / "sparse" / "empty").mkdir()
+    return [str(p / "sparse" / "empty")]
+
+
+def truncated_model(p: Path) -> None:
+    f = p / "sparse" / "0" / "images.bin"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+
+
+def corrupt_model(p: Path) -> None:
+    (p / "sparse" / "0" / "cameras.bin").write_bytes(b"\xff" * 40)
+
+
+def missing_database(p: Path) -> None:
+    (p / "database.db").unlink()
+
+
+def not_a_database(p: Path) -> None:
+    (p / "database.db").write_text("hello, I am not SQLite\n" * 100)
+
+
+def foreign_sqlite(p: Path) -> None:
+    (p / "database.db").unlink()
+    with sqlite3.connect(p / "database.db") as con:
+        con.execute("CREATE TABLE notes (x TEXT)")
+
+
+def no_verified_pairs(p: Path) -> None:
+    db = pycolmap.Database.open(str(p / "database.db"))
+    db.clear_two_view_geometries()
+    db.close()
+
+
+def missing_image(p: Path) -> None:
+    (p / "images" / "005.png").unlink()
+
+
+def wrong_image_size(p: Path) -> None:
+    img = cv2.imread(str(p / "images" / "003.png"))
+    cv2.imwrite(str(p / "images" / "003.png"), cv2.resize(img, (160, 120)))
+
+
+def unsupported_camera(p: Path) -> None:
+    rec = pycolmap.Reconstruction(str(p / "sparse" / "0"))
+    cam = rec.cameras[1]
+    rec.cameras[1] = pycolmap.Camera(model="EQUIRECTANGULAR", width=cam.width, height=cam.height,
+                                     params=[cam.width, cam.height], camera_id=1)
+    rec.write_binary(str(p / "sparse" / "0"))
+
+
+CASES: list[tuple[str, Callable, str]] = [
+    ("missing model", missing_model, "does not exist"),
+    ("empty model", empty_model, "holds no COLMAP model"),
+    ("truncated model", truncated_model, "cannot read the COLMAP model"),
+    ("corrupt model", corrupt_model, "cannot read the COLMAP model"),
+    ("missing database", missing_database, "no database.db found"),
+    ("not a database", not_a_database, "is not an SQLite file"),
+    ("foreign sqlite", foreign_sqlite, "is not a COLMAP database"),
+    ("no verified pairs", no_verified_pairs, "no verified image pairs"),
+    ("missing image", missing_image, "005.png"),
+    ("wrong image size", wrong_image_size, "is 160x120 but its camera"),
+    ("unsupported camera", unsupported_camera, "not a perspective camera"),
+]
+
+
+def assert_clean_failure(result, out: Path, needle: str) -> None:
+    assert result.exit_code != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("colporf: error:") and needle in lines[0], lines[0]
+    assert "Traceback" not in result.output + result.stderr
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]  # no staging left
+
+
+@pytest.mark.parametrize("name,breaker,needle", CASES, ids=[c[0] for c in CASES])
+def test_bad_input(tmp_path: Path, name: str, breaker: Callable, needle: str):
+    project = copy_project(tmp_path / "project")
+    model = breaker(project) or [str(project / "sparse" / "0")]
+    out = tmp_path / "out"
+    result = run_cli("refine", *model, project / "images", "-o", out, "--iters", "3", "-q")
+    assert_clean_failure(result, out, needle)
+
+
+def test_explicit_database_missing(tmp_path: Path):
+    project = copy_project(tmp_path / "project")
+    out = tmp_path / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out,
+                     "--database", tmp_path / "nope.db", "-q")
+    assert_clean_failure(result, out, "does not exist")
+
+
+def test_existing_output_needs_overwrite(tmp_path: Path):
+    project = copy_project(tmp_path / "project")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "-q")
+    assert result.exit_code != 0 and "already exists" in result.stderr and "--overwrite" in result.stderr
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_non_finite_loss_stops_and_writes_nothing(tmp_path: Path):
+    project = copy_project(tmp_path / "project")
+    out = tmp_path / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "20",
+                     "--set", "field.lr=inf", "-q")
+    assert_clean_failure(result, out, "non-finite loss")
+    assert "at iteration 1" in result.stderr
+
+
+def test_bad_setting_is_one_line(tmp_path: Path):
+    project = copy_project(tmp_path / "project")
+    out = tmp_path / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--set", "render.raysx=3")
+    assert_clean_failure(result, out, "unknown setting")

@@ -1,0 +1,77 @@
+"""COLMAP IO: pycolmap round trips, the pixel convention, the first-order camera model."""
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from colporf.colmap_io import private_database_copy, read_matches, read_model, unprojection
+from colporf.geometry import undistorted_normalised
+from conftest import BUNDLED
+
+
+def camera_table(rec: pycolmap.Reconstruction) -> dict:
+    return {i: (c.model_name, c.width, c.height, tuple(c.params)) for i, c in rec.cameras.items()}
+
+
+@pytest.mark.parametrize("fmt", ["bin", "txt"])
+def test_round_trip_keeps_cameras_ids_names_poses(tmp_path: Path, fmt: str):
+    rec = read_model(BUNDLED / "sparse" / "0")
+    (rec.write_binary if fmt == "bin" else rec.write_text)(str(tmp_path))
+    back = read_model(tmp_path)
+    assert camera_table(rec) == camera_table(back)
+    assert {i: im.name for i, im in rec.images.items()} == {i: im.name for i, im in back.images.items()}
+    for i, im in rec.images.items():
+        a, b = im.cam_from_world().matrix(), back.images[i].cam_from_world().matrix()
+        assert np.abs(a - b).max() < 1e-12
+
+
+def test_pixel_centres_follow_colmap_convention():
+    cam = pycolmap.Camera(model="PINHOLE", width=4, height=3, params=[100.0, 100.0, 2.0, 1.5])
+    # the centre of pixel (col 1, row 1) is COLMAP image point (1.5, 1.5)
+    u = unprojection(cam, np.array([[1.5, 1.5]]), with_distortion=False)
+    assert np.allclose(u.x0, [[-0.005, 0.0]])
+
+
+def test_first_order_model_tracks_refined_distorted_camera():
+    cam = pycolmap.Camera(model="OPENCV", width=320, height=240,
+                          params=[300, 305, 165, 118, -0.1, 0.02, 0.001, -0.002])
+    uv = np.random.default_rng(0).uniform([0, 0], [320, 240], size=(2000, 2))
+    table = unprojection(cam, uv, with_distortion=True)
+    moved = pycolmap.Camera(cam.todict())
+    params = np.array(cam.params)
+    params[:5] += [1.5, -1.0, 2.0, -2.5, 0.002]
+    moved.params = params
+    exact = moved.cam_from_img(uv)
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a))  # noqa: E731
+    dk = t(params[4:] - np.array(cam.params)[4:])
+    approx = undistorted_normalised(t(table.x0), t(table.Gy), t(table.Gk), t(uv), t(params[:2]), t(params[2:4]),
+                                    t(np.array(cam.params[:2])), t(np.array(cam.params[2:4])), dk).numpy()
+    assert np.abs(approx - exact).max() * 300 < 0.05  # pixels
+    none = unprojection(cam, uv, with_distortion=False)
+    assert np.abs(none.x0 - cam.cam_from_img(uv)).max() < 1e-12
+
+
+def test_matches_are_read_from_a_private_copy(tmp_path: Path):
+    src = tmp_path / "project"
+    src.mkdir()
+    shutil.copyfile(BUNDLED / "database.db", src / "database.db")  # a WAL-mode database, as COLMAP 4 writes
+    work = tmp_path / "work"
+    work.mkdir()
+    rec = read_model(BUNDLED / "sparse" / "0")
+    pairs = read_matches(private_database_copy(src / "database.db", work), rec)
+    assert [p.name for p in src.iterdir()] == ["database.db"]  # no -wal/-shm appeared beside the original
+    assert len(pairs) > 50
+    p = pairs[0]
+    assert p.xy1.shape == p.xy2.shape and p.xy1.shape[1] == 2
+    # verified matches agree with the model's geometry: small Sampson error under the SfM poses
+    i1, i2 = rec.images[p.image_id1], rec.images[p.image_id2]
+    rel = i2.cam_from_world() * i1.cam_from_world().inverse()
+    E = pycolmap.essential_matrix_from_pose(rel)
+    cam = rec.cameras[i1.camera_id]
+    x1, x2 = cam.cam_from_img(p.xy1), cam.cam_from_img(p.xy2)
+    err = np.sqrt(np.array(pycolmap.compute_squared_sampson_error(x1, x2, E))) * cam.mean_focal_length()
+    assert np.median(err) < 1.0

@@ -1,0 +1,86 @@
+"""`colporf refine` on the perturbed bundled scene, through the CLI, with the CPU defaults."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pycolmap
+
+from conftest import BUNDLED, run_cli, tree_hashes
+
+
+def evaluate(model: Path) -> dict:
+    result = run_cli("evaluate", model, BUNDLED / "gt", "--json")
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def identity(rec: pycolmap.Reconstruction) -> dict:
+    return {
+        "images": {i: (im.name, im.camera_id) for i, im in rec.images.items()},
+        "cameras": {i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()},
+    }
+
+
+def test_refine_halves_the_rotation_error(default_refine: dict):
+    assert default_refine["result"].exit_code == 0, default_refine["result"].stderr
+    before = evaluate(default_refine["project"] / "sparse" / "0")
+    after = evaluate(default_refine["out"])
+    print(f"rotation error {before['rotation_deg']['mean']:.4f} -> {after['rotation_deg']['mean']:.4f} deg")
+    assert before["rotation_deg"]["mean"] > 0.8  # the perturbation really is there
+    assert after["rotation_deg"]["mean"] <= 0.5 * before["rotation_deg"]["mean"]
+    assert after["centre"]["mean"] < before["centre"]["mean"]
+
+
+def test_output_is_the_same_model_with_new_poses(default_refine: dict, tmp_path: Path):
+    rin = pycolmap.Reconstruction(str(default_refine["project"] / "sparse" / "0"))
+    rout = pycolmap.Reconstruction(str(default_refine["out"]))
+    assert identity(rin) == identity(rout)
+    assert rout.num_points3D() > 1000  # re-triangulated with the refined poses
+    assert rout.compute_mean_reprojection_error() < 1.0
+    pycolmap.undistort_images(str(tmp_path / "mvs"), str(default_refine["out"]), str(default_refine["project"] / "images"))
+    assert len(list((tmp_path / "mvs" / "images").iterdir())) == rout.num_images()
+
+
+def test_inputs_are_untouched(default_refine: dict):
+    assert tree_hashes(default_refine["project"]) == default_refine["hashes_before"]
+
+
+def test_report_is_complete(default_refine: dict):
+    report = json.loads((default_refine["out"] / "report.json").read_text())
+    rin = pycolmap.Reconstruction(str(default_refine["project"] / "sparse" / "0"))
+    assert {r["image_id"] for r in report["per_image"]} == set(rin.images)
+    assert all(r["rotation_change_deg"] >= 0 and r["centre_change"] >= 0 for r in report["per_image"])
+    assert report["final_losses"]["epipolar"] < 1.0  # px: the epipolar term converged
+    assert len(report["loss_history"]) > 10
+    assert report["settings"]["iters"] == 1000
+    assert {"total", "train", "per_iteration_ms"} <= set(report["timings_s"])
+    assert {"torch", "pycolmap"} <= set(report["versions"])
+    assert report["alignment_to_input"]["scale"] > 0
+
+
+def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):
+    out = tmp_path / "out"
+    result = run_cli("refine", perturbed_project / "sparse" / "0", perturbed_project / "images", "-o", out,
+                     "--iters", "30", "--refine-intrinsics", "none", "-q")
+    assert result.exit_code == 0, result.stderr
+    rin = pycolmap.Reconstruction(str(perturbed_project / "sparse" / "0"))
+    rout = pycolmap.Reconstruction(str(out))
+    assert {i: list(c.params) for i, c in rin.cameras.items()} == {i: list(c.params) for i, c in rout.cameras.items()}
+    assert identity(rin) == identity(rout)
+
+
+def test_text_model_in_text_model_out(perturbed_project: Path, tmp_path: Path):
+    text = tmp_path / "project" / "sparse" / "0"
+    text.mkdir(parents=True)
+    pycolmap.Reconstruction(str(perturbed_project / "sparse" / "0")).write_text(str(text))
+    out = tmp_path / "out"
+    result = run_cli("refine", text, perturbed_project / "images", "-o", out, "--iters", "10",
+                     "--database", perturbed_project / "database.db", "-q")
+    assert result.exit_code == 0, result.stderr
+    assert (out / "images.txt").is_file() and not (out / "images.bin").exists()
+    overwrite = run_cli("refine", text, perturbed_project / "images", "-o", out, "--iters", "10", "--overwrite",
+                        "--database", perturbed_project / "database.db", "-q")
+    assert overwrite.exit_code == 0, overwrite.stderr
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out")] == []

@@ -1,0 +1,71 @@
+"""Normalisation, the pose residual field at init, and the intrinsics bound."""
+
+import numpy as np
+import torch
+
+from colporf.config import IntrinsicsConfig, PoseConfig
+from colporf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
+from colporf.geometry import so3_exp
+from colporf.scene import CameraTable, fit_normalisation
+
+
+def test_normalisation_inverse_is_identity_and_robust_to_outliers():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2000, 3)) * 2 + np.array([10.0, -3.0, 5.0])
+    cams = rng.normal(size=(20, 3)) * 0.5 + np.array([10.0, -3.0, 5.0]) + np.array([0, 0, 15.0])
+    norm = fit_normalisation(points, cams)
+    assert np.abs(norm.to_world(norm.to_norm(points)) - points).max() < 1e-9
+    strays = np.concatenate([points, rng.normal(size=(100, 3)) * 1e4])
+    norm2 = fit_normalisation(strays, cams)
+    assert np.linalg.norm(norm2.centre - norm.centre) < 0.1 * norm.scale
+    assert abs(norm2.scale / norm.scale - 1) < 0.1
+    inside = np.linalg.norm(norm.to_norm(points), axis=1)
+    assert 0.8 < np.quantile(inside, 0.9) <= 1.0 + 1e-9
+
+
+def random_poses(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return so3_exp(torch.randn(n, 3, generator=g)), torch.randn(n, 3, generator=g) * 2
+
+
+def test_pose_fields_start_at_the_initial_pose_and_stay_within_alpha():
+    R0, C0 = random_poses(12)
+    for cls in (PoseResidualField, PerFramePose):
+        field = cls(R0, C0, PoseConfig())
+        R, C = field()
+        assert (R - R0).abs().max() < 1e-5 and (C - C0).abs().max() < 1e-6
+    porf = PoseResidualField(R0, C0, PoseConfig(alpha=0.01))
+    with torch.no_grad():  # any last layer: the residual is alpha times an O(1) MLP output
+        torch.nn.init.normal_(porf.mlp[-1].weight, std=1.0 / 16)
+        raw = porf.mlp(porf.inputs)
+        assert torch.allclose(porf.residual(), 0.01 * raw)
+        R, C = porf()
+        dr = (porf.r0 + porf.residual()[:, :3]) - porf.r0
+        assert torch.allclose(R, so3_exp(porf.r0 + dr), atol=1e-6)
+        assert (C - C0).abs().max() <= 0.01 * raw[:, 3:].abs().max() + 1e-7
+
+
+def camera(shared: bool = True) -> CameraTable:
+    return CameraTable(camera_id=1, width=320, height=240, f0=torch.tensor([300.0, 300.0]),
+                       c0=torch.tensor([160.0, 120.0]), shared_focal=shared, n_dist=0, pixels=None)
+
+
+def test_intrinsics_residual_cannot_run_away():
+    conf = IntrinsicsConfig()
+    model = IntrinsicsResidual([camera()], conf)
+    opt = torch.optim.Adam(model.parameters(), lr=0.1)
+    for _ in range(500):  # an adversary pushing the principal point and focal length to infinity
+        f, c, _ = model()
+        loss = -(c.sum() + f.sum()) + model.prior()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    f, c, _ = model()
+    assert float((c - model.c0).abs().max()) <= conf.max_pp * 240 + 1e-4
+    assert float((f / model.f0).log().abs().max()) <= conf.max_focal + 1e-6
+    assert torch.allclose(f[0, 0], f[0, 1])  # one focal length stays one
+
+
+def test_intrinsics_residual_starts_at_colmap_values():
+    f, c, dk = IntrinsicsResidual([camera(shared=False)], IntrinsicsConfig())()
+    assert torch.equal(f[0], torch.tensor([300.0, 300.0])) and torch.equal(c[0], torch.tensor([160.0, 120.0]))
