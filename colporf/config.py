@@ -58,6 +58,7 @@ class RenderConfig:
     images_per_batch: int = 8  # images the rays are drawn from
     samples: int = 48  # stratified samples inside the unit sphere
     samples_outside: int = 16  # samples outside it, uniform in inverse depth (contracted region)
+    importance: int = 0  # extra samples per ray drawn from the field's weights (NeuS up-sampling)
     far: float = 100.0  # farthest sample, in normalised units
     eikonal_points: int = 1024  # points for the eikonal term per iteration
     fd_eps: float = 2e-3  # finite-difference step for SDF gradients (contracted units)

@@ -80,7 +80,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
                 cameras[cam.camera_id] = refined_camera(rec.cameras[cam.camera_id], result.focal[k], result.pp[k],
                                                         result.dist_delta[k])
         posed = updated_model(rec, project.image_ids, R_out, C_out, cameras)
-        final = triangulate(posed, db_copy, images_dir, staging / "work" / "triangulation")
+        final = triangulate(posed, db_copy, images_dir, staging / "work" / "triangulation", staging / "colmap.log")
         shutil.rmtree(staging / "work")
         (final.write_binary if fmt == "bin" else final.write_text)(str(staging))
         report = make_report(conf, project, rec, final, result, sim, scene.norm,

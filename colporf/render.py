@@ -83,6 +83,36 @@ def sample_depths(origins: Tensor, dirs: Tensor, conf: RenderConfig, gen: torch.
     return torch.sort(t, dim=-1).values
 
 
+def neus_weights(sdf: Tensor, inv_s: Tensor) -> tuple[Tensor, Tensor]:
+    """Discrete NeuS opacity of the intervals between samples [R x S+1] -> (weights [R x S],
+    transmittance [R x S+1]; its last column is what passes all samples)."""
+    cdf = torch.sigmoid(sdf * inv_s)
+    alpha = ((cdf[:, :-1] - cdf[:, 1:]) / (cdf[:, :-1] + 1e-6)).clamp(0, 1)
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-7], -1), -1)
+    return alpha * trans[:, :-1], trans
+
+
+def importance_depths(field: SceneField, origins: Tensor, dirs: Tensor, t: Tensor, n: int,
+                      gen: torch.Generator | None) -> Tensor:
+    """``n`` more depths per ray drawn from the current field's weights on ``t`` (no gradient),
+    merged with ``t``: samples gather where the surface is, as NeuS' up-sampling does."""
+    with torch.no_grad():
+        y = contract(origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
+        w, _ = neus_weights(field.sdf(y)[0].view(t.shape), field.inv_s())
+        pdf = w + 1e-3 * w.sum(-1, keepdim=True).clamp_min(1e-3) / w.shape[-1]  # keep some everywhere
+        cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1)
+        cdf = cdf / cdf[:, -1:]
+        u = (torch.arange(n, device=t.device) + 0.5) / n
+        u = u.expand(len(t), n).contiguous()
+        if gen is not None:
+            u = u + (torch.rand(u.shape, generator=gen, device=t.device) - 0.5) / n
+        idx = torch.searchsorted(cdf, u.clamp(0, 1 - 1e-6), right=True).clamp(1, t.shape[1] - 1)
+        c0, c1 = cdf.gather(1, idx - 1), cdf.gather(1, idx)
+        t0, t1 = t.gather(1, idx - 1), t.gather(1, idx)
+        frac = ((u - c0) / (c1 - c0).clamp_min(1e-9)).clamp(0, 1)
+        return torch.sort(torch.cat([t, t0 + frac * (t1 - t0)], -1), dim=-1).values
+
+
 def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
            gen: torch.Generator | None = None) -> dict[str, Tensor]:
     """Volume-render rays.
@@ -91,15 +121,12 @@ def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
     ``points`` [R*S x 3] (contracted sample positions, for the eikonal term).
     """
     t = sample_depths(origins, dirs, conf, gen)  # [R x S+1]
+    if conf.importance:
+        t = importance_depths(field, origins, dirs, t, conf.importance, gen)
     n_rays, n_pts = t.shape
     y = contract(origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
     sdf, feat = field.sdf(y)
-    sdf = sdf.view(n_rays, n_pts)
-    inv_s = field.inv_s()
-    cdf = torch.sigmoid(sdf * inv_s)
-    alpha = ((cdf[:, :-1] - cdf[:, 1:]) / (cdf[:, :-1] + 1e-6)).clamp(0, 1)
-    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-7], -1), -1)
-    weights = alpha * trans[:, :-1]
+    weights, trans = neus_weights(sdf.view(n_rays, n_pts), field.inv_s())
     colour = field.colour(feat, y, dirs[:, None].expand(-1, n_pts, -1).reshape(-1, 3)).view(n_rays, n_pts, 3)
     rgb = (weights[..., None] * colour[:, :-1]).sum(1) + trans[:, -1:] * colour[:, -1]
     mid = 0.5 * (t[:, :-1] + t[:, 1:])

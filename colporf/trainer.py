@@ -77,7 +77,7 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> T
             with torch.no_grad():
                 R, C = (t.cpu().numpy() for t in model.pose())
             rec = {k: float(v.detach()) for k, v in terms.items()}
-            rec.update(iteration=it, seconds=time.perf_counter() - start, inv_s=float(model.field.inv_s()),
+            rec.update(iteration=it, seconds=time.perf_counter() - start, inv_s=float(model.field.inv_s().detach()),
                        mean_rotation_update_deg=float(rotation_angle_deg(R0, R).mean()),
                        mean_centre_update=float(np.linalg.norm(C - C0, axis=1).mean()))
             history.append(rec)

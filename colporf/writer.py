@@ -7,6 +7,10 @@ refined poses held fixed) change.
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -71,13 +75,42 @@ def updated_model(rec: pycolmap.Reconstruction, image_ids: list[int], R_c2w: np.
     return out
 
 
-def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path) -> pycolmap.Reconstruction:
-    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator)."""
+@contextmanager
+def native_stderr_to(path: Path) -> Iterator[None]:
+    """Send C++-level stderr (COLMAP's glog) to ``path`` for a while: pycolmap's triangulation
+    resets glog's level, so minloglevel alone does not keep a run quiet."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path,
+                log: Path) -> pycolmap.Reconstruction:
+    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator).
+
+    ``database`` must be a private copy: its cameras are set to the model's first, since
+    COLMAP requires them to agree (a model given other intrinsics than SfM's would fail).
+    """
     work.mkdir(parents=True, exist_ok=True)
     try:
-        return pycolmap.triangulate_points(rec, str(database), str(images_dir), str(work), clear_points=True)
+        db = pycolmap.Database.open(str(database))
+        try:
+            for cam_id, cam in rec.cameras.items():
+                if db.exists_camera(cam_id):
+                    db.update_camera(cam)
+        finally:
+            db.close()
+        with native_stderr_to(log):
+            return pycolmap.triangulate_points(rec, str(database), str(images_dir), str(work), clear_points=True)
     except Exception as e:
-        raise ColporfError(f"point triangulation failed: {e}") from None
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()] if log.exists() else []
+        raise ColporfError(f"point triangulation failed: {lines[-1] if lines else e}") from None
 
 
 def to_world(norm: Normalisation, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,405 @@
+#!/usr/bin/env python
+"""DTU scan65 pose-accuracy benchmark (issue 3): COLMAP -> baselines -> colporf rows vs the calibration.
+
+    python benchmarks/dtu.py --quick            # rows U, P4, P1 at a short budget, 2 CPU cores
+    python benchmarks/dtu.py --rows P1,P2,P3,P4 --iters 2000 --work /tmp/dtu65
+
+Cached in --work: the SfM (pycolmap: CPU SIFT, exhaustive matching, one SIMPLE_RADIAL camera, incremental
+mapping, 1 thread, fixed seeds), ``gt/`` (calibration poses in DTU mm, GT PINHOLE), start models, runs.
+Pixels: ``cameras_800x600.npz`` puts integer coordinates at pixel centres, COLMAP the first centre at
+(0.5, 0.5): cx_colmap = cx_npz + 0.5 (and cy); ``sampson_check`` tests this on the verified matches.
+Protocol P rows put the GT PINHOLE into the model; the database keypoints stay raw SIFT positions (SfM's
+SIMPLE_RADIAL k is small here). Error-vs-iteration curves use the poses colporf logs every ``log_every``
+iterations (a forward hook on its pose module), scored like ``colporf.evaluate``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+import pycolmap
+
+from colporf import ColporfError
+from colporf.colmap_io import read_matches, read_model
+from colporf.evaluate import camera_poses, evaluate
+from colporf.geometry import rotation_angle_deg
+from colporf.writer import align_centres, sim3_apply, triangulate, updated_model
+
+DATA = Path("/work/shared/data/dtu_scan65")
+COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
+Cameras = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # name -> (K npz convention, R, t)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One colporf configuration of the benchmark."""
+    start: str  # "sfm" (the SfM model as is), "sfm_gtK" (SfM poses, GT PINHOLE), "linear_gtK"
+    pose_model: str
+    intrinsics: str
+    epipolar: bool
+    label: str
+
+
+ROWS = {
+    "U": Row("sfm", "porf", "focal-pp", True, "U: PoRF+epi, SfM intrinsics refined (default)"),
+    "P1": Row("sfm_gtK", "per-frame", "none", False, "P1: GT K, per-frame, no epipolar"),
+    "P2": Row("sfm_gtK", "porf", "none", False, "P2: GT K, PoRF, no epipolar"),
+    "P3": Row("sfm_gtK", "per-frame", "none", True, "P3: GT K, per-frame + epipolar"),
+    "P4": Row("sfm_gtK", "porf", "none", True, "P4: GT K, PoRF + epipolar"),
+    "L4": Row("linear_gtK", "porf", "none", True, "L4: GT K, PoRF + epipolar, from linear init"),
+}
+ABLATION = ("P1", "P2", "P3", "P4")
+QUICK_ROWS = ("U", "P4", "P1")
+QUICK_ITERS = 800  # 3 rows x ~0.24 s/iter (1 torch thread, shared 2-core CPU): about 10 min
+
+
+def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """P (3x4, any scale and sign) = s K [R | t]: K with K[2,2] = 1 and positive diagonal, det R = +1."""
+    K, R, C = cv2.decomposeProjectionMatrix(P)[:3]
+    C = C[:3, 0] / C[3, 0]
+    D = np.diag(np.sign(np.diag(K)))
+    K, R = K @ D, D @ R
+    R = -R if np.linalg.det(R) < 0 else R
+    K, t = K / K[2, 2], -R @ C
+    Pn = (K @ np.hstack([R, t[:, None]])).ravel()
+    s = float(P.ravel() @ Pn / (Pn @ Pn))
+    assert np.abs(P.ravel() - s * Pn).max() < 1e-6 * np.abs(P).max(), "decomposition does not reproduce P"
+    return K, R, t
+
+
+def load_cameras(path: Path, half: bool) -> Cameras:
+    """image name -> (K at 800x600, npz convention; world-to-camera R, t in mm) of all 49 images."""
+    d, out = np.load(path), {}
+    for i in range(49):
+        K, R, t = decompose(d[f"world_mat_{i}"][:3].astype(np.float64))
+        if half:  # 1600x1200 -> 800x600, both with integer = pixel centre
+            K = np.diag([0.5, 0.5, 1.0]) @ K
+            K[:2, 2] -= 0.25
+        out[f"{i:06d}.jpg"] = (K, R, t)
+    return out
+
+
+def pinhole(K: np.ndarray, camera_id: int) -> pycolmap.Camera:
+    """A COLMAP PINHOLE camera from an npz-convention K (its skew, ~1e-4 px, is dropped)."""
+    params = [K[0, 0], K[1, 1], K[0, 2] + COLMAP_SHIFT, K[1, 2] + COLMAP_SHIFT]
+    return pycolmap.Camera(model="PINHOLE", width=800, height=600, params=params, camera_id=camera_id)
+
+
+def build_sfm(work: Path, images: Path) -> dict:
+    """database.db + sparse/0 (the largest model), built once; returns the build timings."""
+    sparse, db, timing = work / "sparse" / "0", work / "database.db", work / "sfm_timing.json"
+    if (sparse / "images.bin").is_file():
+        return json.loads(timing.read_text()) if timing.is_file() else {}
+    work.mkdir(parents=True, exist_ok=True)
+    for p in (db, work / "mapper", work / "sparse"):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    pycolmap.set_random_seed(0)
+    t0, t = time.perf_counter(), {}
+    reader, extract = pycolmap.ImageReaderOptions(), pycolmap.FeatureExtractionOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    extract.num_threads, extract.use_gpu = 1, False
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extract, device=pycolmap.Device.cpu)
+    t["extract_s"] = time.perf_counter() - t0
+    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    match.num_threads, match.use_gpu = 1, False
+    verify.ransac.random_seed = 0
+    pycolmap.match_exhaustive(db, matching_options=match, verification_options=verify, device=pycolmap.Device.cpu)
+    t["match_s"] = time.perf_counter() - t0 - t["extract_s"]
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = opts.mapper.num_threads = 1
+    opts.random_seed = opts.mapper.random_seed = 0
+    recs = pycolmap.incremental_mapping(db, images, work / "mapper", options=opts)
+    tmp = work / "sparse" / "0.tmp"
+    tmp.mkdir(parents=True)
+    max(recs.values(), key=lambda r: r.num_reg_images()).write_binary(str(tmp))
+    tmp.rename(sparse)
+    shutil.rmtree(work / "mapper")
+    t.update(map_s=time.perf_counter() - t0 - t["extract_s"] - t["match_s"], num_models=len(recs))
+    timing.write_text(json.dumps(t, indent=1))
+    return t
+
+
+def build_gt(work: Path, gt: Cameras) -> pycolmap.Reconstruction:
+    """gt/: calibration poses, GT PINHOLE (one shared camera if all K agree to 0.01 px), database ids."""
+    db = pycolmap.Database.open(str(work / "database.db"))
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    db.close()
+    rec, Ks = pycolmap.Reconstruction(), np.stack([K for K, _, _ in gt.values()])
+    shared = float(np.abs(Ks - Ks.mean(0)).max()) < 0.01
+    if shared:
+        rec.add_camera_with_trivial_rig(pinhole(Ks.mean(0), 1))
+    for name, image_id in sorted(ids.items()):
+        K, R, t = gt[name]
+        if not shared:
+            rec.add_camera_with_trivial_rig(pinhole(K, image_id))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1 if shared else image_id,
+                                                        image_id=image_id), pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    (work / "gt").mkdir(exist_ok=True)
+    rec.write_binary(str(work / "gt"))
+    return rec
+
+
+def with_camera(rec: pycolmap.Reconstruction, cam: pycolmap.Camera) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` whose every camera gets ``cam``'s model and parameters."""
+    out = pycolmap.Reconstruction(rec)
+    for c in out.cameras.values():
+        c.model, c.params = cam.model, cam.params
+    return out
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, refine_intrinsics: bool) -> pycolmap.Reconstruction:
+    """pycolmap's global BA (poses + points; focal, pp and distortion too if asked) on a copy."""
+    out, o = pycolmap.Reconstruction(rec), pycolmap.BundleAdjustmentOptions()
+    o.refine_focal_length = o.refine_principal_point = o.refine_extra_params = refine_intrinsics
+    o.print_summary, o.ceres.solver_options.num_threads = False, 1
+    pycolmap.bundle_adjustment(out, o)
+    return out
+
+
+def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, shifts: np.ndarray) -> dict:
+    """Median Sampson distance (px) of the verified inliers under the GT calibration, for shifts (dx, dy)
+    added to the npz principal point. COLMAP's convention predicts the minimum at (0.5, 0.5)."""
+    pairs = [(gt[gt_rec.images[m.image_id1].name], gt[gt_rec.images[m.image_id2].name], m.xy1, m.xy2)
+             for m in read_matches(db_path, gt_rec)]
+
+    def median(shift: np.ndarray) -> float:
+        d = []
+        for (K1, R1, t1), (K2, R2, t2), x1, x2 in pairs:
+            S = np.zeros((3, 3))
+            S[:2, 2] = shift
+            A1, A2 = np.linalg.inv(K1 + S), np.linalg.inv(K2 + S)
+            R = R2 @ R1.T
+            tx = np.cross(np.eye(3), t2 - R @ t1)  # [t]_x
+            F = A2.T @ tx @ R @ A1
+            h1, h2 = np.c_[x1, np.ones(len(x1))], np.c_[x2, np.ones(len(x2))]
+            Fx1, Ftx2 = h1 @ F.T, h2 @ F
+            den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+            d.append(np.abs(np.sum(h2 * Fx1, axis=1)) / np.sqrt(den))
+        return float(np.median(np.concatenate(d)))
+
+    grid = {(float(dx), float(dy)): median(np.array([dx, dy])) for dx in shifts for dy in shifts}
+    best = min(grid, key=grid.get)
+    x, y, m = np.array([[dx, dy, v] for (dx, dy), v in grid.items() if max(abs(dx - best[0]), abs(dy - best[1])) <= 0.75]).T
+    c = np.linalg.lstsq(np.c_[x * x, y * y, x * y, x, y, np.ones_like(x)], m, rcond=None)[0]  # quadratic near best
+    fit = np.linalg.solve([[2 * c[0], c[2]], [c[2], 2 * c[1]]], -c[3:5])
+    return {"num_pairs": len(pairs), "num_matches": int(sum(len(p[2]) for p in pairs)),
+            "median_px_no_shift": grid[(0.0, 0.0)], "median_px_shift_0.5": grid[(0.5, 0.5)],
+            "best_shift_px": list(best), "median_px_best": grid[best], "fit_min_shift_px": fit.tolist(),
+            "grid_dx_dy_median": [[dx, dy, m] for (dx, dy), m in sorted(grid.items())]}
+
+
+def pose_errors(names: list[str], R: np.ndarray, C: np.ndarray, gt_poses: dict) -> tuple[float, float]:
+    """Mean rotation (deg) / centre (mm) error of camera-to-world (R, C) after Umeyama onto the GT."""
+    R_g, C_g = np.stack([gt_poses[n][0] for n in names]), np.stack([gt_poses[n][1] for n in names])
+    R_a, C_a = sim3_apply(align_centres(C, C_g, robust=False), R, C)
+    return float(rotation_angle_deg(R_g, R_a).mean()), float(np.linalg.norm(C_a - C_g, axis=1).mean())
+
+
+def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tuple[Path, Path]],
+            gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
+    """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
+    import torch
+    import colporf.refine as cref
+    from colporf.config import RefineConfig, confs
+    from colporf.model import PoRFModel
+    from colporf.trainer import TrainResult
+
+    row, out = ROWS[key], work / "runs" / f"{key}_it{iters}"
+    record_path = out.parent / f"{out.name}.json"
+    if record_path.is_file() and out.is_dir() and not rerun:
+        return json.loads(record_path.read_text())
+    conf = confs["default"]()
+    conf.device, conf.iters, conf.pose.model, conf.intrinsics.mode = device, iters, row.pose_model, row.intrinsics
+    if not row.epipolar:
+        conf.loss.epipolar = 0.0
+    gt_poses, traj, orig_train = camera_poses(gt_rec), [], cref.train
+
+    def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
+        """colporf's train(), recording the poses it logs (its no_grad calls of the pose module)."""
+        snaps = []
+        hook = model.pose.register_forward_hook(lambda _m, _i, o: None if torch.is_grad_enabled() else snaps.append(
+            tuple(x.detach().double().cpu().numpy() for x in o)))
+        try:
+            result = orig_train(model, conf, show_progress)
+        finally:
+            hook.remove()
+        # history entry `it` holds the poses after it + 1 optimiser steps; the last snapshot is the
+        # final pose() call after the loop (the same poses as the last entry)
+        its = [0] + [h["iteration"] + 1 for h in result.history]
+        snaps = [(model.scene.R0.double().cpu().numpy(), model.scene.C0.double().cpu().numpy())] + snaps[:-1]
+        if len(snaps) == len(its):
+            for it, (R, C) in zip(its, snaps):
+                rot, cen = pose_errors(model.scene.names, R, C, gt_poses)
+                traj.append({"iteration": it, "rotation_deg": rot, "centre_mm": cen})
+        return result
+
+    cref.train, t0 = train_logged, time.perf_counter()
+    try:
+        model_dir, database = starts[row.start]
+        cref.main(conf, model_dir, DATA / "images", out, database=database, overwrite=True,
+                  show_progress=sys.stderr.isatty())
+    finally:
+        cref.train = orig_train
+    wall = time.perf_counter() - t0
+    res, report = evaluate(read_model(out), gt_rec), json.loads((out / "report.json").read_text())
+    record = {"row": key, "label": row.label, "config": asdict(row), "iters": iters, "wall_s": wall,
+              "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
+              "torch_threads": torch.get_num_threads(), "rotation_deg": res["rotation_deg"],
+              "centre_mm": res["centre"], "num_images": res["num_images"], "cameras": report["cameras"],
+              "final_losses": report["final_losses"], "trajectory": traj}
+    record_path.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def make_starts(work: Path, sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera,
+                lin: Cameras) -> dict[str, tuple[Path, Path]]:
+    """(model, database) per start: SfM; SfM poses + GT PINHOLE; linear-init poses + GT PINHOLE
+    (re-triangulated). COLMAP's triangulator (run by colporf at the end) requires the database camera
+    model to equal the model's, so the GT-K starts get a database copy holding the GT camera."""
+    db, db_gtk, tmp = work / "database.db", work / "database_gtK.db", work / "database_gtK.tmp"
+    if not db_gtk.is_file():
+        shutil.copyfile(db, tmp)
+        d = pycolmap.Database.open(str(tmp))
+        for cam in d.read_all_cameras():
+            cam.model, cam.params = gt_cam.model, gt_cam.params
+            d.update_camera(cam)
+        d.close()
+        tmp.rename(db_gtk)
+    starts = {"sfm": (work / "sparse" / "0", db), "sfm_gtK": (work / "starts" / "sfm_gtK", db_gtk),
+              "linear_gtK": (work / "starts" / "linear_gtK", db_gtk)}
+    gtk = with_camera(sfm, gt_cam)
+    if not starts["sfm_gtK"][0].is_dir():
+        starts["sfm_gtK"][0].mkdir(parents=True)
+        gtk.write_binary(str(starts["sfm_gtK"][0]))
+    if not starts["linear_gtK"][0].is_dir():
+        ids = sorted(i for i, im in gtk.images.items() if im.has_pose)
+        Rt = [lin[gtk.images[i].name][1:] for i in ids]
+        posed = updated_model(gtk, ids, np.stack([R.T for R, _ in Rt]), np.stack([-R.T @ t for R, t in Rt]), {})
+        posed = triangulate(posed, db_gtk, DATA / "images", work / "starts" / "tri")
+        shutil.rmtree(work / "starts" / "tri")
+        starts["linear_gtK"][0].mkdir(parents=True)
+        posed.write_binary(str(starts["linear_gtK"][0]))
+    return starts
+
+
+def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
+    """Mean rotation error vs iteration per colporf row (ablation rows solid), baselines as lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in rows:
+        tr, label = r["trajectory"], f"{r['label']} ({r['rotation_deg']['mean']:.3f})"
+        if tr:
+            ax.plot([p["iteration"] for p in tr], [p["rotation_deg"] for p in tr],
+                    "-" if r["row"] in ABLATION else "--", label=label)
+        else:
+            ax.plot([r["iters"]], [r["rotation_deg"]["mean"]], "o", label=label + " final only")
+    for key, colour in (("SfM", "black"), ("BA (intrinsics refined)", "tab:brown"), ("BA (GT intrinsics fixed)", "grey")):
+        ax.axhline(base[key]["rotation_deg"], color=colour, ls=":", label=f"{key} ({base[key]['rotation_deg']:.3f})")
+    ax.set(xlabel="iteration", ylabel="mean rotation error vs calibration (deg)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@click.command()
+@click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-dtu65"), show_default=True)
+@click.option("--rows", "rows_arg", help=f"Comma list of {','.join(ROWS)}, or 'none' (baselines only). "
+              f"Default: all; --quick: {','.join(QUICK_ROWS)}.")
+@click.option("--iters", type=click.IntRange(min=1), help=f"Iterations per row (default: colporf's; --quick: {QUICK_ITERS}).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch CPU threads; more threads than free cores makes colporf ~10x slower.")
+@click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations.")
+@click.option("--rerun", is_flag=True, help="Ignore cached colporf runs.")
+@click.option("--json-out", type=click.Path(path_type=Path), help="Also write the results here.")
+def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threads: int, quick: bool,
+         rerun: bool, json_out: Path | None) -> None:
+    """DTU scan65: COLMAP, BA baselines and colporf rows against the calibration (mean errors)."""
+    import torch
+    from colporf.cli import setup_logging
+    from colporf.config import confs
+
+    setup_logging(quiet=False, verbose=False)
+    torch.set_num_threads(threads)
+    keys = list(QUICK_ROWS if quick else ROWS) if rows_arg is None else \
+        [] if rows_arg == "none" else [k.strip() for k in rows_arg.split(",")]
+    if bad := [k for k in keys if k not in ROWS]:
+        raise click.BadParameter(f"unknown rows {bad}; choose from {list(ROWS)}", param_hint="--rows")
+    iters = iters or (QUICK_ITERS if quick else confs["default"]().iters)
+    mode = f"{'QUICK' if quick else 'full'} mode: rows {','.join(keys) or 'none'} at {iters} iterations each"
+    click.echo(f"== {mode} (colporf default {confs['default']().iters}; short budgets are not converged)")
+
+    t0 = time.perf_counter()
+    sfm_timing = build_sfm(work, DATA / "images")
+    click.echo(f"SfM: {time.perf_counter() - t0:.1f} s this run; build timings {sfm_timing}")
+    sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(DATA / "cameras_800x600.npz", half=False)
+    gt_rec = build_gt(work, gt_cal)
+    gt_cam = next(iter(gt_rec.cameras.values()))
+    t1 = time.perf_counter()
+    check = sampson_check(work / "database.db", gt_rec, gt_cal, np.arange(-1.0, 2.01, 0.25))
+    click.echo(f"Sampson check ({time.perf_counter() - t1:.1f} s; {check['num_matches']} inliers of "
+               f"{check['num_pairs']} pairs; GT calibration): median {check['median_px_no_shift']:.4f} px with the "
+               f"npz pp, {check['median_px_shift_0.5']:.4f} px with +0.5 px, best {check['median_px_best']:.4f} px "
+               f"at (dx, dy) = {check['best_shift_px']}, quadratic-fit minimum {np.round(check['fit_min_shift_px'], 2)}")
+
+    starts = make_starts(work, sfm, gt_cam, load_cameras(DATA / "cameras_linear_init.npz", half=True))
+    makers = {"SfM": lambda: sfm, "BA (intrinsics refined)": lambda: bundle_adjust(sfm, True),
+              "BA (GT intrinsics fixed)": lambda: bundle_adjust(with_camera(sfm, gt_cam), False),
+              "linear init": lambda: read_model(starts["linear_gtK"][0])}
+    base, table = {}, []
+    for name, make in makers.items():
+        t1 = time.perf_counter()
+        rec = make()
+        res = evaluate(rec, gt_rec)
+        base[name] = {"rotation_deg": res["rotation_deg"]["mean"], "centre_mm": res["centre"]["mean"],
+                      "wall_s": time.perf_counter() - t1, "iters": None, "num_images": res["num_images"],
+                      "cameras": {str(k): [c.model_name, list(map(float, c.params))] for k, c in rec.cameras.items()}}
+        table.append({"row": name, **{k: base[name][k] for k in ("rotation_deg", "centre_mm", "wall_s", "iters")}})
+
+    records = []
+    for key in keys:
+        click.echo(f"== {ROWS[key].label}, {iters} iterations")
+        try:
+            r = run_row(key, iters, device, work, starts, gt_rec, rerun)
+        except ColporfError as e:
+            raise click.ClickException(f"row {key}: {e}") from None
+        records.append(r)
+        table.append({"row": r["label"], "rotation_deg": r["rotation_deg"]["mean"], "centre_mm": r["centre_mm"]["mean"],
+                      "wall_s": r["wall_s"], "iters": r["iters"]})
+        if r["trajectory"]:
+            click.echo(f"   trajectory end {r['trajectory'][-1]['rotation_deg']:.4f} deg, final model "
+                       f"{r['rotation_deg']['mean']:.4f} deg (should agree); {r['per_iteration_ms']:.0f} ms/iter")
+
+    click.echo(f"\nDTU scan65, {sfm.num_reg_images()}/49 images registered; {mode}")
+    click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s}")
+    for t in table:
+        click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['centre_mm']:10.4f} {t['wall_s']:8.1f} "
+                   f"{t['iters'] or '-':>6}")
+    out = {"mode": mode, "quick": quick, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
+           "sfm_timing_s": sfm_timing, "sfm_registered": sfm.num_reg_images(), "sampson_check": check,
+           "table": table, "baselines": base, "rows": records, "total_wall_s": time.perf_counter() - t0}
+    for p in [work / "results.json"] + ([json_out] if json_out else []):
+        p.write_text(json.dumps(out, indent=1))
+    if records:
+        plot(records, base, work / "rotation_vs_iter.png",
+             f"DTU scan65: mean rotation error vs calibration during each run ({mode});\n"
+             "poses logged every 25 iterations within one run per row; learning rates decay over the budget")
+    click.echo(f"wrote {work / 'results.json'}" + (f" and {work / 'rotation_vs_iter.png'}" if records else ""))
+
+
+if __name__ == "__main__":
+    main()
