@@ -22,6 +22,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import colporf  # noqa: F401  first: it loads the system zlib before pycolmap (see colporf/__init__.py)
 import click
 import cv2
 import numpy as np
@@ -33,7 +34,7 @@ from colporf.evaluate import camera_poses, evaluate
 from colporf.geometry import rotation_angle_deg
 from colporf.writer import align_centres, sim3_apply, triangulate, updated_model
 
-DATA = Path("/work/shared/data/dtu_scan65")
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65"  # ../shared beside the repo
 COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
 Cameras = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # name -> (K npz convention, R, t)
 
@@ -284,7 +285,7 @@ def make_starts(work: Path, sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camer
         ids = sorted(i for i, im in gtk.images.items() if im.has_pose)
         Rt = [lin[gtk.images[i].name][1:] for i in ids]
         posed = updated_model(gtk, ids, np.stack([R.T for R, _ in Rt]), np.stack([-R.T @ t for R, t in Rt]), {})
-        posed = triangulate(posed, db_gtk, DATA / "images", work / "starts" / "tri")
+        posed = triangulate(posed, db_gtk, DATA / "images", work / "starts" / "tri", work / "starts" / "colmap.log")
         shutil.rmtree(work / "starts" / "tri")
         starts["linear_gtK"][0].mkdir(parents=True)
         posed.write_binary(str(starts["linear_gtK"][0]))

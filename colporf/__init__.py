@@ -5,6 +5,12 @@ the command line (``colporf refine`` / ``colporf evaluate``) is a thin wrapper.
 """
 
 import logging
+import zlib  # noqa: F401  (before any pycolmap import; see below)
+
+# pycolmap's wheel links zlib-ng statically, and the system libz.so.1 it pulls in (for
+# libgfortran) gets its internal calls bound into that copy when pycolmap loads it first:
+# every later zlib user (PNG writes by matplotlib/Pillow/OpenCV, zlib.compress) then corrupts
+# the heap. Loading libz.so.1 first, through Python's zlib module (RTLD_NOW), binds it to itself.
 
 __version__ = "0.1.0"
 

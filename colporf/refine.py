@@ -9,24 +9,21 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import pycolmap
 import torch
 
-from . import ColporfError, __version__, logger
-from .colmap_io import Project, find_database, load_project, model_format, private_database_copy, read_model
+from . import ColporfError, logger
+from .colmap_io import find_database, load_project, model_format, private_database_copy, read_model
 from .config import RefineConfig
-from .geometry import rotation_angle_deg
 from .model import PoRFModel
-from .scene import Normalisation, build_scene
-from .trainer import TrainResult, train
+from .report import make_report, plot_report
+from .scene import build_scene
+from .trainer import train
 from .writer import align_centres, refined_camera, sim3_apply, to_world, triangulate, updated_model
 
 
@@ -86,6 +83,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         report = make_report(conf, project, rec, final, result, sim, scene.norm,
                              time.perf_counter() - t0, t_load, device)
         (staging / "report.json").write_text(json.dumps(report, indent=1))
+        plot_report(report, staging / "report.png")
         if out_dir.exists():  # --overwrite: swap only once the new model is complete
             old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
             os.replace(out_dir, old / "model")
@@ -98,41 +96,3 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
             shutil.rmtree(staging, ignore_errors=True)
     logger.info("wrote %s", out_dir)
     return final
-
-
-def make_report(conf: RefineConfig, project: Project, rec: pycolmap.Reconstruction,
-                final: pycolmap.Reconstruction, result: TrainResult, sim: pycolmap.Sim3d, norm: Normalisation,
-                seconds: float, load_seconds: float, device: torch.device) -> dict:
-    """Everything a person needs to check a run: per-image changes, losses, settings, timings."""
-    per_image = []
-    R_in = project.R_c2w
-    R_new = np.stack([final.images[i].cam_from_world().inverse().rotation.matrix() for i in project.image_ids])
-    C_new = np.stack([final.images[i].projection_center() for i in project.image_ids])
-    rot = rotation_angle_deg(R_in, R_new)
-    cen = np.linalg.norm(C_new - project.centres, axis=1)
-    for image_id, name, r, c in zip(project.image_ids, project.names, rot, cen):
-        per_image.append({"image_id": image_id, "name": name, "rotation_change_deg": float(r), "centre_change": float(c)})
-    cameras = {str(cid): {"model": cam.model_name, "params_in": list(map(float, rec.cameras[cid].params)),
-                          "params_out": list(map(float, final.cameras[cid].params))}
-               for cid, cam in final.cameras.items()}
-    last = result.history[-1] if result.history else {}
-    return {
-        "colporf_version": __version__,
-        "versions": {"python": sys.version.split()[0], "torch": torch.__version__, "pycolmap": pycolmap.__version__,
-                     "numpy": np.__version__, "platform": platform.platform()},
-        "device": str(device),
-        "settings": conf.to_dict(),
-        "timings_s": {"total": seconds, "load": load_seconds, "train": result.seconds,
-                      "per_iteration_ms": 1000 * result.seconds / max(conf.iters, 1)},
-        "summary": {"num_images": len(per_image), "num_pairs": len(project.pairs),
-                    "mean_rotation_change_deg": float(rot.mean()), "max_rotation_change_deg": float(rot.max()),
-                    "mean_centre_change": float(cen.mean()), "num_points3D": final.num_points3D(),
-                    "mean_reprojection_error_px": float(final.compute_mean_reprojection_error())},
-        "final_losses": {k: last.get(k) for k in ("colour", "eikonal", "epipolar", "inlier_rate", "prior", "total")},
-        "alignment_to_input": {"scale": float(sim.scale), "rotation_xyzw": sim.rotation.quat.tolist(),
-                               "translation": np.asarray(sim.translation).tolist()},
-        "normalisation": {"centre": norm.centre.tolist(), "scale": norm.scale},
-        "cameras": cameras,
-        "per_image": per_image,
-        "loss_history": result.history,
-    }

@@ -1,6 +1,8 @@
 """COLMAP IO: pycolmap round trips, the pixel convention, the first-order camera model."""
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -75,3 +77,11 @@ def test_matches_are_read_from_a_private_copy(tmp_path: Path):
     x1, x2 = cam.cam_from_img(p.xy1), cam.cam_from_img(p.xy2)
     err = np.sqrt(np.array(pycolmap.compute_squared_sampson_error(x1, x2, E))) * cam.mean_focal_length()
     assert np.median(err) < 1.0
+
+
+def test_png_writing_survives_pycolmap():
+    """pycolmap's bundled zlib-ng must not hijack the system zlib (heap corruption on PNG writes)."""
+    code = ("import colporf, pycolmap, zlib, numpy as np, cv2; "
+            "assert len(zlib.compress(b'x' * 100000)) < 1000; "
+            "cv2.imencode('.png', np.zeros((64, 64, 3), np.uint8))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

@@ -56,6 +56,7 @@ def test_report_is_complete(default_refine: dict):
     assert len(report["loss_history"]) > 10
     assert report["settings"]["iters"] == 1000
     assert {"total", "train", "per_iteration_ms"} <= set(report["timings_s"])
+    assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
     assert report["alignment_to_input"]["scale"] > 0
 
