@@ -121,8 +121,8 @@ def apply_overrides(conf: RefineConfig, items: list[str]) -> RefineConfig:
         try:
             if isinstance(current, bool):
                 value: Any = {"true": True, "false": False, "1": True, "0": False}[raw.lower()]
-            elif isinstance(current, tuple):
-                value = tuple(type(current[0])(v) for v in raw.split(","))
+            elif isinstance(current, tuple):  # comma list of numbers; empty string for ()
+                value = tuple(float(v) if "." in v or "e" in v.lower() else int(v) for v in raw.split(",") if v)
             else:
                 value = type(current)(raw)
         except (ValueError, KeyError):

@@ -1,8 +1,9 @@
 """Rays from refined cameras, samples along them, and NeuS volume rendering of the SDF.
 
 Sampling: stratified inside the unit sphere (where the object is), then uniform in inverse
-depth out to ``far``; every point goes through the mip-NeRF 360 contraction, so one field
-holds object and background and no masks are needed. Opacity uses the discrete NeuS form
+depth out to ``far``, optionally (``importance``) plus samples drawn from the current field's
+weights; every point goes through the mip-NeRF 360 contraction, so one field holds object
+and background and no masks are needed. Opacity uses the discrete NeuS form
 alpha_i = max((Phi(s f_i) - Phi(s f_{i+1})) / Phi(s f_i), 0) on SDF values at the sample
 points, which needs no normals; the transmittance left after the last sample takes the
 colour of the last sample (an opaque far shell).

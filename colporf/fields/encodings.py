@@ -28,7 +28,7 @@ class DenseGrid(nn.Module):
     def set_progress(self, progress: float) -> None:
         """progress in [0, 1]: level l (of L) is fully on once progress passes its share of the span."""
         a, b = self.span
-        n = len(self.grids)
+        n = len(self.level_weight)
         ramp = (progress - a) / max(b - a, 1e-9) * max(n - 1, 1)
         w = torch.clamp(ramp - torch.arange(n, dtype=torch.float32) + 1, 0.0, 1.0)
         w[0] = 1.0
