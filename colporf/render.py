@@ -121,7 +121,9 @@ def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
     Returns ``rgb`` [R x 3], ``weights`` [R x S], ``depth`` [R] (normalised units) and
     ``points`` [R*S x 3] (contracted sample positions, for the eikonal term).
     """
-    t = sample_depths(origins, dirs, conf, gen)  # [R x S+1]
+    # Depths are constants of the pose (as in BARF/NeuS): gradients reach the pose through
+    # o + t d only, and rays that miss the unit sphere (sqrt at 0) cannot poison them.
+    t = sample_depths(origins.detach(), dirs.detach(), conf, gen)  # [R x S+1]
     if conf.importance:
         t = importance_depths(field, origins, dirs, t, conf.importance, gen)
     n_rays, n_pts = t.shape

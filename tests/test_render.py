@@ -33,3 +33,12 @@ def test_importance_samples_gather_at_the_surface():
     assert bool((t_all[:, 1:] >= t_all[:, :-1]).all())
     near = lambda x: ((x - 1.0).abs() < 0.15).float().mean()  # noqa: E731
     assert float(near(t_all)) > 2 * float(near(t))
+
+
+def test_rays_missing_the_sphere_give_finite_pose_gradients():
+    field = SceneField(FieldConfig())
+    origins = torch.tensor([[0.0, 0.0, -3.0], [0.0, 2.0, -3.0]], requires_grad=True)  # 2nd misses
+    dirs = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], requires_grad=True)
+    out = render(field, origins, dirs, RenderConfig(), torch.Generator().manual_seed(0))
+    out["rgb"].sum().backward()
+    assert torch.isfinite(origins.grad).all() and torch.isfinite(dirs.grad).all()
