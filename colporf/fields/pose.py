@@ -9,22 +9,38 @@ from ..config import IntrinsicsConfig, PoseConfig
 from ..geometry import so3_exp, so3_log_np
 
 
-class PoseResidualField(nn.Module):
-    """PoRF: one MLP shared by all frames maps (i_norm, r0, t0) to an alpha-scaled 6-D residual.
+class InitialPoseResidual(nn.Module):
+    """Initial camera-to-world poses plus a 6-D residual in the paper's additive composition:
+    r = r0 + dr (axis-angle), t = t0 + dt (camera centre, normalised frame)."""
 
-    r0 is the axis-angle of the initial camera-to-world rotation, t0 the camera centre in the
-    normalised frame; the refined pose is r0 + alpha*dr, t0 + alpha*dt (the paper's additive
-    composition). The last layer starts at zero, so training starts exactly at COLMAP's poses.
-    """
-
-    def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
+    def __init__(self, R0: Tensor, C0: Tensor):
         super().__init__()
-        n = len(R0)
         r0 = torch.as_tensor(so3_log_np(R0.double().cpu().numpy()), dtype=torch.float32, device=R0.device)
         self.register_buffer("r0", r0)
         self.register_buffer("t0", C0.clone())
+
+    def residual(self) -> Tensor:
+        """[N x 6] (dr, dt)."""
+        raise NotImplementedError
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        """Refined camera-to-world rotations [N x 3 x 3] and centres [N x 3] of all frames."""
+        d = self.residual()
+        return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
+
+
+class PoseResidualField(InitialPoseResidual):
+    """PoRF: one MLP shared by all frames maps (i_norm, r0, t0) to an alpha-scaled 6-D residual.
+
+    r0 is the axis-angle of the initial camera-to-world rotation, t0 the camera centre in the
+    normalised frame. The last layer starts at zero, so training starts exactly at COLMAP's poses.
+    """
+
+    def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
+        super().__init__(R0, C0)
+        n = len(R0)
         index = 2 * torch.arange(n, dtype=torch.float32, device=R0.device) / n - 1
-        self.register_buffer("inputs", torch.cat([index[:, None], r0, C0], dim=1))
+        self.register_buffer("inputs", torch.cat([index[:, None], self.r0, self.t0], dim=1))
         layers: list[nn.Module] = [nn.Linear(7, conf.hidden), nn.ELU()]
         for _ in range(conf.layers):
             layers += [nn.Linear(conf.hidden, conf.hidden), nn.ELU()]
@@ -38,27 +54,19 @@ class PoseResidualField(nn.Module):
         """[N x 6] (dr, dt) in the normalised frame, already alpha-scaled."""
         return self.alpha * self.mlp(self.inputs)
 
-    def forward(self) -> tuple[Tensor, Tensor]:
-        """Refined camera-to-world rotations [N x 3 x 3] and centres [N x 3] of all frames."""
-        d = self.residual()
-        return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
 
-
-class PerFramePose(PoseResidualField):
+class PerFramePose(InitialPoseResidual):
     """The conventional baseline: a free zero-initialised 6-D residual per image, same composition."""
 
     def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
-        nn.Module.__init__(self)
-        r0 = torch.as_tensor(so3_log_np(R0.double().cpu().numpy()), dtype=torch.float32, device=R0.device)
-        self.register_buffer("r0", r0)
-        self.register_buffer("t0", C0.clone())
+        super().__init__(R0, C0)
         self.delta = nn.Parameter(torch.zeros(len(R0), 6, device=R0.device))
 
     def residual(self) -> Tensor:
         return self.delta
 
 
-def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> PoseResidualField:
+def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResidual:
     return {"porf": PoseResidualField, "per-frame": PerFramePose}[conf.model](R0, C0, conf)
 
 
