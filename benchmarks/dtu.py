@@ -46,16 +46,19 @@ class Row:
     pose_model: str
     intrinsics: str
     epipolar: bool
+    features: bool  # colporf's feature stage (denser SIFT + BA) before the joint optimisation
     label: str
 
 
 ROWS = {
-    "U": Row("sfm", "porf", "focal-pp", True, "U: PoRF+epi, SfM intrinsics refined (default)"),
-    "P1": Row("sfm_gtK", "per-frame", "none", False, "P1: GT K, per-frame, no epipolar"),
-    "P2": Row("sfm_gtK", "porf", "none", False, "P2: GT K, PoRF, no epipolar"),
-    "P3": Row("sfm_gtK", "per-frame", "none", True, "P3: GT K, per-frame + epipolar"),
-    "P4": Row("sfm_gtK", "porf", "none", True, "P4: GT K, PoRF + epipolar"),
-    "L4": Row("linear_gtK", "porf", "none", True, "L4: GT K, PoRF + epipolar, from linear init"),
+    "U": Row("sfm", "porf", "default", True, True, "U: colporf defaults, SfM intrinsics refined"),
+    "P1": Row("sfm_gtK", "per-frame", "none", False, False, "P1: GT K, per-frame, no epipolar"),
+    "P2": Row("sfm_gtK", "porf", "none", False, False, "P2: GT K, PoRF, no epipolar"),
+    "P3": Row("sfm_gtK", "per-frame", "none", True, False, "P3: GT K, per-frame + epipolar"),
+    "P4": Row("sfm_gtK", "porf", "none", True, False, "P4: GT K, PoRF + epipolar"),
+    "P4F": Row("sfm_gtK", "porf", "none", True, True, "P4F: GT K, feature stage + P4"),
+    "L4": Row("linear_gtK", "porf", "none", True, False, "L4: GT K, P4 from linear init"),
+    "L4F": Row("linear_gtK", "porf", "none", True, True, "L4F: GT K, feature stage + P4, linear init"),
 }
 ABLATION = ("P1", "P2", "P3", "P4")
 QUICK_ROWS = ("U", "P4", "P1")
@@ -219,7 +222,10 @@ def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tup
     if record_path.is_file() and out.is_dir() and not rerun:
         return json.loads(record_path.read_text())
     conf = confs["default"]()
-    conf.device, conf.iters, conf.pose.model, conf.intrinsics.mode = device, iters, row.pose_model, row.intrinsics
+    conf.device, conf.iters, conf.pose.model = device, iters, row.pose_model
+    if row.intrinsics != "default":
+        conf.intrinsics.mode = row.intrinsics
+    conf.features.densify = conf.features.bundle_adjust = row.features
     if not row.epipolar:
         conf.loss.epipolar = 0.0
     gt_poses, traj, orig_train = camera_poses(gt_rec), [], cref.train

@@ -60,9 +60,11 @@ def main() -> None:
 @click.option("--iters", type=click.IntRange(min=1), help="Training iterations (default from the preset).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--pose-model", type=click.Choice(["porf", "per-frame"]), default="porf", show_default=True)
-@click.option("--refine-intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="focal-pp",
+@click.option("--refine-intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="all",
               show_default=True, help="Which camera parameters are refined with the poses.")
 @click.option("--no-epipolar", is_flag=True, help="Drop the epipolar loss (rendering only).")
+@click.option("--no-feature-stage", is_flag=True,
+              help="Skip the denser SIFT + bundle adjustment before the joint optimisation (the paper's pipeline).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Any setting, e.g. --set render.rays=1024 --set loss.threshold=10.")
@@ -70,7 +72,8 @@ def main() -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
 def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None, preset: str,
-           iters: int | None, device: str, pose_model: str, refine_intrinsics: str, no_epipolar: bool, seed: int,
+           iters: int | None, device: str, pose_model: str, refine_intrinsics: str, no_epipolar: bool,
+           no_feature_stage: bool, seed: int,
            overrides: tuple[str, ...], overwrite: bool, quiet: bool, verbose: bool) -> None:
     """Refine the model in SPARSE_DIR (images in IMAGES_DIR) into OUT_DIR."""
     setup_logging(quiet, verbose)
@@ -86,6 +89,8 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
             conf.iters = iters
         if no_epipolar:
             conf.loss.epipolar = 0.0
+        if no_feature_stage:
+            conf.features.densify = conf.features.bundle_adjust = False
         apply_overrides(conf, list(overrides))
         refine_main(conf, sparse_dir, images_dir, out_dir, database=database, overwrite=overwrite,
                     show_progress=not quiet)

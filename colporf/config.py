@@ -25,13 +25,22 @@ class PoseConfig:
 
 @dataclass
 class IntrinsicsConfig:
-    mode: Literal["none", "focal-pp", "all"] = "focal-pp"  # what of each COLMAP camera is refined
+    mode: Literal["none", "focal-pp", "all"] = "all"  # what of each COLMAP camera is refined (all: + distortion)
     max_focal: float = 0.03  # bound on the relative focal change (tanh-limited)
     max_pp: float = 0.04  # bound on the principal point shift, fraction of the shorter image side
     max_dist: float = 0.05  # bound on the change of each distortion parameter ('all' only)
     prior: float = 1e-3  # weight of the quadratic prior pulling the residual towards zero
     lr: float = 1e-3  # Adam learning rate of the (unit-less, pre-tanh) residual
     start: float = 0.25  # fraction of the iterations before intrinsics move (geometry first)
+
+
+@dataclass
+class FeatureConfig:
+    densify: bool = True  # re-extract denser SIFT (private copy) and match it on the verified pairs
+    max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
+    peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
+    bundle_adjust: bool = True  # one pycolmap BA (intrinsics freed as intrinsics.mode says) first
+    threads: int = 2  # CPU threads of the extraction, matching and BA
 
 
 @dataclass
@@ -83,6 +92,7 @@ class RefineConfig:
     log_every: int = 25  # loss history period
     pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
+    features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)

@@ -20,6 +20,7 @@ import torch
 from . import ColporfError, logger
 from .colmap_io import find_database, load_project, model_format, private_database_copy, read_model
 from .config import RefineConfig
+from .features import prepare
 from .model import PoRFModel
 from .report import make_report, plot_report
 from .scene import build_scene
@@ -62,7 +63,9 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     try:
         (staging / "work").mkdir()
         db_copy = private_database_copy(database, staging / "work")
-        project = load_project(rec, images_dir, db_copy, with_distortion=conf.intrinsics.mode == "all")
+        start, db_copy = prepare(rec, db_copy, images_dir, conf.intrinsics.mode, conf.features,
+                                 staging / "work", staging / "colmap.log")
+        project = load_project(start, images_dir, db_copy, with_distortion=conf.intrinsics.mode == "all")
         scene = build_scene(project).to(device)
         t_load = time.perf_counter() - t0
         model = PoRFModel(scene, conf).to(device)
@@ -74,13 +77,13 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         cameras = {}
         if conf.intrinsics.mode != "none":
             for k, cam in enumerate(scene.cameras):
-                cameras[cam.camera_id] = refined_camera(rec.cameras[cam.camera_id], result.focal[k], result.pp[k],
+                cameras[cam.camera_id] = refined_camera(start.cameras[cam.camera_id], result.focal[k], result.pp[k],
                                                         result.dist_delta[k])
         posed = updated_model(rec, project.image_ids, R_out, C_out, cameras)
         final = triangulate(posed, db_copy, images_dir, staging / "work" / "triangulation", staging / "colmap.log")
         shutil.rmtree(staging / "work")
         (final.write_binary if fmt == "bin" else final.write_text)(str(staging))
-        report = make_report(conf, project, rec, final, result, sim, scene.norm,
+        report = make_report(conf, project, rec, start, final, result, sim, scene.norm,
                              time.perf_counter() - t0, t_load, device)
         (staging / "report.json").write_text(json.dumps(report, indent=1))
         plot_report(report, staging / "report.png")

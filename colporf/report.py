@@ -17,19 +17,23 @@ from .scene import Normalisation
 from .trainer import TrainResult
 
 
-def make_report(conf: RefineConfig, project: Project, rec: pycolmap.Reconstruction,
+def make_report(conf: RefineConfig, project: Project, rec: pycolmap.Reconstruction, start: pycolmap.Reconstruction,
                 final: pycolmap.Reconstruction, result: TrainResult, sim: pycolmap.Sim3d, norm: Normalisation,
                 seconds: float, load_seconds: float, device: torch.device) -> dict:
     """Everything a person needs to check a run: per-image changes, losses, settings, timings."""
     per_image = []
-    R_in = project.R_c2w
+    R_in = np.stack([rec.images[i].cam_from_world().inverse().rotation.matrix() for i in project.image_ids])
+    C_in = np.stack([rec.images[i].projection_center() for i in project.image_ids])
     R_new = np.stack([final.images[i].cam_from_world().inverse().rotation.matrix() for i in project.image_ids])
     C_new = np.stack([final.images[i].projection_center() for i in project.image_ids])
     rot = rotation_angle_deg(R_in, R_new)
-    cen = np.linalg.norm(C_new - project.centres, axis=1)
-    for image_id, name, r, c in zip(project.image_ids, project.names, rot, cen):
-        per_image.append({"image_id": image_id, "name": name, "rotation_change_deg": float(r), "centre_change": float(c)})
+    rot_ba = rotation_angle_deg(R_in, project.R_c2w)  # the feature stage's share of the change
+    cen = np.linalg.norm(C_new - C_in, axis=1)
+    for image_id, name, r, rb, c in zip(project.image_ids, project.names, rot, rot_ba, cen):
+        per_image.append({"image_id": image_id, "name": name, "rotation_change_deg": float(r),
+                          "rotation_change_by_features_deg": float(rb), "centre_change": float(c)})
     cameras = {str(cid): {"model": cam.model_name, "params_in": list(map(float, rec.cameras[cid].params)),
+                          "params_after_features": list(map(float, start.cameras[cid].params)),
                           "params_out": list(map(float, final.cameras[cid].params))}
                for cid, cam in final.cameras.items()}
     last = result.history[-1] if result.history else {}
@@ -39,10 +43,11 @@ def make_report(conf: RefineConfig, project: Project, rec: pycolmap.Reconstructi
                      "numpy": np.__version__, "platform": platform.platform()},
         "device": str(device),
         "settings": conf.to_dict(),
-        "timings_s": {"total": seconds, "load": load_seconds, "train": result.seconds,
+        "timings_s": {"total": seconds, "load_and_features": load_seconds, "train": result.seconds,
                       "per_iteration_ms": 1000 * result.seconds / max(conf.iters, 1)},
         "summary": {"num_images": len(per_image), "num_pairs": len(project.pairs),
-                    "mean_rotation_change_deg": float(rot.mean()), "max_rotation_change_deg": float(rot.max()),
+                    "mean_rotation_change_deg": float(rot.mean()),
+                    "mean_rotation_change_by_features_deg": float(rot_ba.mean()), "max_rotation_change_deg": float(rot.max()),
                     "mean_centre_change": float(cen.mean()), "num_points3D": final.num_points3D(),
                     "mean_reprojection_error_px": float(final.compute_mean_reprojection_error())},
         "final_losses": {k: last.get(k) for k in ("colour", "eikonal", "epipolar", "inlier_rate", "prior", "total")},

@@ -92,7 +92,8 @@ def native_stderr_to(path: Path) -> Iterator[None]:
 
 def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path,
                 log: Path) -> pycolmap.Reconstruction:
-    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator).
+    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator),
+    in a copy of ``rec`` (pycolmap replaces the points of the model it is given).
 
     ``database`` must be a private copy: its cameras are set to the model's first, since
     COLMAP requires them to agree (a model given other intrinsics than SfM's would fail).
@@ -107,7 +108,8 @@ def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, 
         finally:
             db.close()
         with native_stderr_to(log):
-            return pycolmap.triangulate_points(rec, str(database), str(images_dir), str(work), clear_points=True)
+            return pycolmap.triangulate_points(pycolmap.Reconstruction(rec), str(database), str(images_dir), str(work),
+                                               clear_points=True)
     except Exception as e:
         lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()] if log.exists() else []
         raise ColporfError(f"point triangulation failed: {lines[-1] if lines else e}") from None

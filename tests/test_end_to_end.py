@@ -23,13 +23,13 @@ def identity(rec: pycolmap.Reconstruction) -> dict:
     }
 
 
-def test_refine_halves_the_rotation_error(default_refine: dict):
+def test_refine_removes_90_percent_of_the_rotation_error(default_refine: dict):
     assert default_refine["result"].exit_code == 0, default_refine["result"].stderr
     before = evaluate(default_refine["project"] / "sparse" / "0")
     after = evaluate(default_refine["out"])
     print(f"rotation error {before['rotation_deg']['mean']:.4f} -> {after['rotation_deg']['mean']:.4f} deg")
     assert before["rotation_deg"]["mean"] > 0.8  # the perturbation really is there
-    assert after["rotation_deg"]["mean"] <= 0.5 * before["rotation_deg"]["mean"]
+    assert after["rotation_deg"]["mean"] <= 0.1 * before["rotation_deg"]["mean"]  # issue 3's bar
     assert after["centre"]["mean"] < before["centre"]["mean"]
 
 
@@ -52,10 +52,12 @@ def test_report_is_complete(default_refine: dict):
     rin = pycolmap.Reconstruction(str(default_refine["project"] / "sparse" / "0"))
     assert {r["image_id"] for r in report["per_image"]} == set(rin.images)
     assert all(r["rotation_change_deg"] >= 0 and r["centre_change"] >= 0 for r in report["per_image"])
+    assert report["summary"]["mean_rotation_change_by_features_deg"] > 0.5  # the BA undid most of the 1 deg
+    assert report["cameras"]["1"]["params_after_features"] != report["cameras"]["1"]["params_in"]
     assert report["final_losses"]["epipolar"] < 1.0  # px: the epipolar term converged
     assert len(report["loss_history"]) > 10
     assert report["settings"]["iters"] == 1000
-    assert {"total", "train", "per_iteration_ms"} <= set(report["timings_s"])
+    assert {"total", "load_and_features", "train", "per_iteration_ms"} <= set(report["timings_s"])
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
     assert report["alignment_to_input"]["scale"] > 0

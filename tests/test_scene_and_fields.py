@@ -61,7 +61,7 @@ def test_intrinsics_residual_cannot_run_away():
         loss.backward()
         opt.step()
     f, c, _ = model()
-    assert float((c - model.c0).abs().max()) <= conf.max_pp * 240 + 1e-4
+    assert float((c - model.c0).detach().abs().max()) <= conf.max_pp * 240 + 1e-4
     assert float((f / model.f0).log().abs().max()) <= conf.max_focal + 1e-6
     assert torch.allclose(f[0, 0], f[0, 1])  # one focal length stays one
 
