@@ -1,21 +1,28 @@
 #!/usr/bin/env python
 """DTU scan65 pose-accuracy benchmark (issue 3): COLMAP -> baselines -> colporf rows vs the calibration.
 
-    python benchmarks/dtu.py --quick            # rows U, P4, P1 at a short budget, 2 CPU cores
-    python benchmarks/dtu.py --rows P1,P2,P3,P4 --iters 2000 --work /tmp/dtu65
+    python benchmarks/dtu.py --quick            # rows U, P4, P1 at the default budget, < 15 min on 2 CPU cores
+    python benchmarks/dtu.py --rows U,P1,P2,P3,P4,P4F,L4,L4F --iters 1000 --threads 2
+
+Rows: U is the user's command (colporf defaults from the SfM model). P1-P4 are the paper's ablation
+under its conditions (GT PINHOLE put into the model, intrinsics fixed, joint optimisation only, no
+feature stage); P4F and L4F add colporf's feature stage (denser SIFT + BA) to P4 and to L4 (P4 from
+the noisy linear-init cameras).
 
 Cached in --work: the SfM (pycolmap: CPU SIFT, exhaustive matching, one SIMPLE_RADIAL camera, incremental
 mapping, 1 thread, fixed seeds), ``gt/`` (calibration poses in DTU mm, GT PINHOLE), start models, runs.
 Pixels: ``cameras_800x600.npz`` puts integer coordinates at pixel centres, COLMAP the first centre at
 (0.5, 0.5): cx_colmap = cx_npz + 0.5 (and cy); ``sampson_check`` tests this on the verified matches.
 Protocol P rows put the GT PINHOLE into the model; the database keypoints stay raw SIFT positions (SfM's
-SIMPLE_RADIAL k is small here). Error-vs-iteration curves use the poses colporf logs every ``log_every``
-iterations (a forward hook on its pose module), scored like ``colporf.evaluate``.
+SIMPLE_RADIAL k is small here). Error-vs-iteration curves and the time to 0.2 deg use the poses colporf
+logs every ``log_every`` iterations (benchmarks/trajectory.py), scored like ``colporf.evaluate``; the
+first point is the start of the joint optimisation, after the feature stage.
 """
 
 from __future__ import annotations
 
 import json
+import resource
 import shutil
 import sys
 import time
@@ -30,9 +37,9 @@ import pycolmap
 
 from colporf import ColporfError
 from colporf.colmap_io import read_matches, read_model
-from colporf.evaluate import camera_poses, evaluate
-from colporf.geometry import rotation_angle_deg
-from colporf.writer import align_centres, sim3_apply, triangulate, updated_model
+from colporf.evaluate import evaluate
+from colporf.writer import triangulate, updated_model
+from trajectory import refine_logged, time_to
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65"  # ../shared beside the repo
 COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
@@ -62,7 +69,7 @@ ROWS = {
 }
 ABLATION = ("P1", "P2", "P3", "P4")
 QUICK_ROWS = ("U", "P4", "P1")
-QUICK_ITERS = 800  # 3 rows x ~0.24 s/iter (1 torch thread, shared 2-core CPU): about 10 min
+QUICK_ITERS = 500  # the default budget; 3 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U): ~8 min
 
 
 def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -201,21 +208,11 @@ def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, s
             "grid_dx_dy_median": [[dx, dy, m] for (dx, dy), m in sorted(grid.items())]}
 
 
-def pose_errors(names: list[str], R: np.ndarray, C: np.ndarray, gt_poses: dict) -> tuple[float, float]:
-    """Mean rotation (deg) / centre (mm) error of camera-to-world (R, C) after Umeyama onto the GT."""
-    R_g, C_g = np.stack([gt_poses[n][0] for n in names]), np.stack([gt_poses[n][1] for n in names])
-    R_a, C_a = sim3_apply(align_centres(C, C_g, robust=False), R, C)
-    return float(rotation_angle_deg(R_g, R_a).mean()), float(np.linalg.norm(C_a - C_g, axis=1).mean())
-
-
 def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tuple[Path, Path]],
             gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
     """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
     import torch
-    import colporf.refine as cref
-    from colporf.config import RefineConfig, confs
-    from colporf.model import PoRFModel
-    from colporf.trainer import TrainResult
+    from colporf.config import confs
 
     row, out = ROWS[key], work / "runs" / f"{key}_it{iters}"
     record_path = out.parent / f"{out.name}.json"
@@ -228,38 +225,13 @@ def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tup
     conf.features.densify = conf.features.bundle_adjust = row.features
     if not row.epipolar:
         conf.loss.epipolar = 0.0
-    gt_poses, traj, orig_train = camera_poses(gt_rec), [], cref.train
-
-    def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
-        """colporf's train(), recording the poses it logs (its no_grad calls of the pose module)."""
-        snaps = []
-        hook = model.pose.register_forward_hook(lambda _m, _i, o: None if torch.is_grad_enabled() else snaps.append(
-            tuple(x.detach().double().cpu().numpy() for x in o)))
-        try:
-            result = orig_train(model, conf, show_progress)
-        finally:
-            hook.remove()
-        # history entry `it` holds the poses after it + 1 optimiser steps; the last snapshot is the
-        # final pose() call after the loop (the same poses as the last entry)
-        its = [0] + [h["iteration"] + 1 for h in result.history]
-        snaps = [(model.scene.R0.double().cpu().numpy(), model.scene.C0.double().cpu().numpy())] + snaps[:-1]
-        if len(snaps) == len(its):
-            for it, (R, C) in zip(its, snaps):
-                rot, cen = pose_errors(model.scene.names, R, C, gt_poses)
-                traj.append({"iteration": it, "rotation_deg": rot, "centre_mm": cen})
-        return result
-
-    cref.train, t0 = train_logged, time.perf_counter()
-    try:
-        model_dir, database = starts[row.start]
-        cref.main(conf, model_dir, DATA / "images", out, database=database, overwrite=True,
-                  show_progress=sys.stderr.isatty())
-    finally:
-        cref.train = orig_train
-    wall = time.perf_counter() - t0
-    res, report = evaluate(read_model(out), gt_rec), json.loads((out / "report.json").read_text())
+    model_dir, database = starts[row.start]
+    traj, report, wall = refine_logged(conf, model_dir, DATA / "images", out, database, gt_rec, sys.stderr.isatty())
+    res = evaluate(read_model(out), gt_rec)
     record = {"row": key, "label": row.label, "config": asdict(row), "iters": iters, "wall_s": wall,
               "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
+              "feature_stage_s": report["timings_s"]["load_and_features"], "time_to_deg": time_to(traj, (0.2, 0.16)),
+              "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
               "torch_threads": torch.get_num_threads(), "rotation_deg": res["rotation_deg"],
               "centre_mm": res["centre"], "num_images": res["num_images"], "cameras": report["cameras"],
               "final_losses": report["final_losses"], "trajectory": traj}
@@ -385,17 +357,19 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
         except ColporfError as e:
             raise click.ClickException(f"row {key}: {e}") from None
         records.append(r)
+        hit = (r.get("time_to_deg") or {}).get("0.2")
         table.append({"row": r["label"], "rotation_deg": r["rotation_deg"]["mean"], "centre_mm": r["centre_mm"]["mean"],
-                      "wall_s": r["wall_s"], "iters": r["iters"]})
+                      "wall_s": r["wall_s"], "iters": r["iters"], "to_0.2_s": hit and hit["wall_s"]})
         if r["trajectory"]:
             click.echo(f"   trajectory end {r['trajectory'][-1]['rotation_deg']:.4f} deg, final model "
                        f"{r['rotation_deg']['mean']:.4f} deg (should agree); {r['per_iteration_ms']:.0f} ms/iter")
 
     click.echo(f"\nDTU scan65, {sfm.num_reg_images()}/49 images registered; {mode}")
-    click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s}")
+    click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s} {'to 0.2 deg s':>12s}")
     for t in table:
+        to = t.get("to_0.2_s")
         click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['centre_mm']:10.4f} {t['wall_s']:8.1f} "
-                   f"{t['iters'] or '-':>6}")
+                   f"{t['iters'] or '-':>6} {'-' if to is None else f'{to:.1f}':>12s}")
     out = {"mode": mode, "quick": quick, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
            "sfm_timing_s": sfm_timing, "sfm_registered": sfm.num_reg_images(), "sampson_check": check,
            "table": table, "baselines": base, "rows": records, "total_wall_s": time.perf_counter() - t0}

@@ -1,12 +1,19 @@
 #!/usr/bin/env python
-"""Per-iteration cost of the default field against the paper-faithful one, on the same machine.
+"""Speed (issue 4): per-iteration cost of the default field against the paper-faithful one on the
+same machine, time to the accuracy bar, peak memory.
 
-    python benchmarks/speed.py                 # bundled scene, CPU or CUDA (auto)
-    python benchmarks/speed.py --iters 30 --device cpu
+    python benchmarks/speed.py                  # bundled scene, CPU or CUDA (auto)
+    python benchmarks/speed.py --quick          # fewer timed iterations, paper preset stopped early
 
-Times full training iterations (rays, render, losses, backward, Adam) after a short warm-up,
-and prints ms/iteration, iterations/s, peak RSS (and peak CUDA memory on a GPU) per preset.
-Time-to-accuracy lives in benchmarks/dtu.py; this script measures cost only.
+1. Cost: full training iterations (rays, render, losses, backward, Adam) after a warm-up, all grid
+   levels on (the most expensive phase), for the ``default`` and ``paper`` presets.
+2. Time to the bar on the bundled scene from the 1 deg / 1 % perturbation the tests use:
+   - the default command (feature stage + joint optimisation) to the issue's bar, 90 % less
+     rotation error;
+   - the joint optimisation alone (``--no-feature-stage``), default vs paper preset, to half the
+     start error; the paper preset runs ``--paper-iters`` iterations and, if it has not reached the
+     bar by then, is reported as not reached within that budget (with its last error).
+DTU scan65 time-to-0.2-deg comes from benchmarks/dtu.py (its table's last column).
 """
 
 from __future__ import annotations
@@ -17,16 +24,21 @@ import tempfile
 import time
 from pathlib import Path
 
+import colporf  # noqa: F401  first: it loads the system zlib before pycolmap (see colporf/__init__.py)
 import click
+import pycolmap
 import torch
 
 from colporf.colmap_io import load_project, private_database_copy, read_model
-from colporf.config import confs
+from colporf.config import RefineConfig, confs
+from colporf.evaluate import evaluate, perturb
 from colporf.model import PoRFModel
 from colporf.refine import pick_device
 from colporf.scene import build_scene
+from trajectory import refine_logged, time_to
 
 SCENE = Path(__file__).resolve().parents[1] / "examples" / "scene"
+PERTURB = (1.0, 0.01, 0)  # deg, fraction of the camera spread, seed: as tests/conftest.py
 
 
 def time_preset(name: str, scene, device: torch.device, iters: int, warmup: int) -> dict:
@@ -35,7 +47,7 @@ def time_preset(name: str, scene, device: torch.device, iters: int, warmup: int)
     model = PoRFModel(scene, conf).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, foreach=True)
     gen = torch.Generator(device=device).manual_seed(0)
-    model.field.set_progress(1.0)  # all grid levels on: the most expensive phase
+    model.field.set_progress(1.0)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
 
@@ -55,37 +67,79 @@ def time_preset(name: str, scene, device: torch.device, iters: int, warmup: int)
     if device.type == "cuda":
         torch.cuda.synchronize()
     ms = 1000 * (time.perf_counter() - t0) / iters
-    out = {"preset": name, "ms_per_iter": ms, "iters_per_s": 1000 / ms,
-           "samples_per_ray": conf.render.samples + conf.render.samples_outside + 1 + conf.render.importance,
-           "rays": conf.render.rays}
+    r = conf.render
+    out = {"preset": name, "ms_per_iter": ms, "iters_per_s": 1000 / ms, "rays": r.rays,
+           "samples": f"{r.samples}+{r.importance}+{r.samples_outside}"}
     if device.type == "cuda":
         out["peak_cuda_gib"] = torch.cuda.max_memory_allocated() / 2**30
     return out
 
 
+def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, work: Path, bar: float) -> dict:
+    traj, report, wall = refine_logged(conf, project / "sparse" / "0", project / "images", work / "out",
+                                       project / "database.db", gt, show_progress=False)
+    hit = time_to(traj, (bar,))[f"{bar:g}"]
+    shutil.rmtree(work / "out")
+    return {"start_deg": traj[0]["rotation_deg"] if traj else None, "final_deg": traj[-1]["rotation_deg"] if traj else None,
+            "iters": conf.iters, "wall_s": wall, "feature_stage_s": report["timings_s"]["load_and_features"],
+            "hit": hit}
+
+
 @click.command()
-@click.option("--iters", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--iters", type=click.IntRange(min=1), default=20, show_default=True, help="Timed iterations (cost).")
 @click.option("--warmup", type=click.IntRange(min=0), default=3, show_default=True)
+@click.option("--paper-iters", type=click.IntRange(min=1), default=300, show_default=True,
+              help="Budget of the paper preset's time-to-bar run.")
+@click.option("--quick", is_flag=True, help="--iters 5 --warmup 1 --paper-iters 60.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def main(iters: int, warmup: int, device: str) -> None:
+def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str) -> None:
+    from colporf.cli import setup_logging
+
+    setup_logging(quiet=True, verbose=False)
+    if quick:
+        iters, warmup, paper_iters = 5, 1, 60
     dev = pick_device(device)
     work = Path(tempfile.mkdtemp(prefix="colporf-speed-"))
     try:
         rec = read_model(SCENE / "sparse" / "0")
         project = load_project(rec, SCENE / "images", private_database_copy(SCENE / "database.db", work), False)
         scene = build_scene(project).to(dev)
+        rows = [time_preset(name, scene, dev, iters, warmup) for name in ("default", "paper")]
+        click.echo(f"device {dev} ({torch.cuda.get_device_name() if dev.type == 'cuda' else 'CPU'}), torch threads "
+                   f"{torch.get_num_threads()}, bundled scene ({scene.num_images} images), {iters} timed iterations "
+                   f"after {warmup} warm-up")
+        for r in rows:
+            extra = f", peak CUDA {r['peak_cuda_gib']:.2f} GiB" if "peak_cuda_gib" in r else ""
+            click.echo(f"{r['preset']:>8s}: {r['ms_per_iter']:8.1f} ms/iter  {r['iters_per_s']:6.2f} it/s  "
+                       f"({r['rays']} rays x {r['samples']} samples){extra}")
+        click.echo(f"paper / default per-iteration cost: {rows[1]['ms_per_iter'] / rows[0]['ms_per_iter']:.1f}x")
+
+        proj = work / "project"
+        shutil.copytree(SCENE, proj, ignore=shutil.ignore_patterns("gt"))
+        perturb(read_model(proj / "sparse" / "0"), *PERTURB).write_binary(str(proj / "sparse" / "0"))
+        gt = read_model(SCENE / "gt")
+        start = evaluate(read_model(proj / "sparse" / "0"), gt)["rotation_deg"]["mean"]
+        runs = []
+        conf = confs["default"]()
+        conf.device = device
+        runs.append(("default command", 0.1 * start, conf))
+        for name in ("default", "paper"):
+            conf = confs[name]()
+            conf.device, conf.features.densify, conf.features.bundle_adjust = device, False, False
+            if name == "paper":
+                conf.iters = paper_iters
+            runs.append((f"joint only, {name} preset", 0.5 * start, conf))
+        click.echo(f"\ntime to the bar, bundled scene perturbed by {PERTURB[0]} deg (start {start:.3f} deg):")
+        for label, bar, conf in runs:
+            r = time_to_bar(conf, proj, gt, work, bar)
+            got = (f"reached at {r['hit']['wall_s']:.1f} s (iteration {r['hit']['iteration']})" if r["hit"]
+                   else f"not reached in {r['iters']} iterations")
+            click.echo(f"  {label:28s} bar {bar:.3f} deg: {got}; {r['iters']} iterations -> {r['final_deg']:.3f} deg, "
+                       f"whole refine {r['wall_s']:.1f} s (before iteration 0: {r['feature_stage_s']:.1f} s)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    rows = [time_preset(name, scene, dev, iters, warmup) for name in ("default", "paper")]
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
-    click.echo(f"device {dev}, torch threads {torch.get_num_threads()}, bundled scene "
-               f"({scene.num_images} images), {iters} timed iterations after {warmup} warm-up")
-    for r in rows:
-        extra = f", peak CUDA {r['peak_cuda_gib']:.2f} GiB" if "peak_cuda_gib" in r else ""
-        click.echo(f"{r['preset']:>8s}: {r['ms_per_iter']:8.1f} ms/iter  {r['iters_per_s']:6.2f} it/s  "
-                   f"({r['rays']} rays x {r['samples_per_ray']} samples){extra}")
-    click.echo(f"paper / default per-iteration cost: {rows[1]['ms_per_iter'] / rows[0]['ms_per_iter']:.1f}x; "
-               f"peak RSS of the process {rss:.2f} GiB")
+    click.echo(f"peak RSS of this process: {rss:.2f} GiB")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ class PoseConfig:
     layers: int = 2  # PoRF hidden layers after the input layer (paper: 2)
     alpha: float = 0.01  # output scale of the residual (paper: 0.01)
     lr: float = 5e-3  # Adam learning rate of the pose parameters, cosine-decayed (paper: 5e-4, constant)
+    start: float = 0.2  # fraction of the iterations before poses move: photometric gradients of the
+    # initial sphere are noise (rendering-only runs from the start diverge: 45 deg on the bundled scene)
 
 
 @dataclass
@@ -39,7 +41,8 @@ class FeatureConfig:
     densify: bool = True  # re-extract denser SIFT (private copy) and match it on the verified pairs
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
-    bundle_adjust: bool = True  # one pycolmap BA (intrinsics freed as intrinsics.mode says) first
+    bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
+    max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA
 
 
@@ -85,7 +88,7 @@ class LossConfig:
 
 @dataclass
 class RefineConfig:
-    iters: int = 1000  # training iterations
+    iters: int = 500  # training iterations (after the feature stage; more did not help on DTU scan65)
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations
@@ -102,10 +105,10 @@ class RefineConfig:
 
 
 def paper() -> RefineConfig:
-    """The paper-faithful configuration: NeuS MLP field, 64 + 64 samples + 32 outside, lr 5e-4."""
+    """The paper-faithful configuration: NeuS MLP field, 64 + 64 importance + 32 outside samples, lr 5e-4."""
     conf = RefineConfig()
     conf.field = FieldConfig(kind="mlp", lr=5e-4)
-    conf.render = RenderConfig(samples=128, samples_outside=32, images_per_batch=1)
+    conf.render = RenderConfig(samples=64, importance=64, samples_outside=32, images_per_batch=1)
     conf.warmup = 500
     return conf
 

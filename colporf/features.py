@@ -91,15 +91,36 @@ def bundle_adjust(rec: pycolmap.Reconstruction, mode: str, threads: int, log: Pa
     return out
 
 
+def observations(rec: pycolmap.Reconstruction) -> int:
+    return sum(p.track.length() for p in rec.points3D.values())
+
+
 def prepare(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, mode: str, conf: FeatureConfig,
             work: Path, log: Path) -> tuple[pycolmap.Reconstruction, Path]:
-    """The start of the joint optimisation and the database its epipolar term reads."""
+    """The start of the joint optimisation and the database its epipolar term reads.
+
+    Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
+    alternate while the tracks keep growing: from poses a degree or more off the first
+    triangulation keeps few, mostly two-view tracks (DTU scan65 from its 1.8 deg linear-init
+    cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
+    with better poses recovers more (30k, then 45k observations: 0.39 deg).
+    """
     if conf.densify:
         database = densify(database, images_dir, rec, conf, work, log)
-        rec = triangulate(rec, database, images_dir, work / "triangulation", log)
-    if conf.bundle_adjust:
-        if rec.num_points3D() == 0:
-            logger.warning("the model has no 3D points: skipping the bundle adjustment")
-        else:
-            rec = bundle_adjust(rec, mode, conf.threads, log)
+    if not (conf.densify or conf.bundle_adjust):
+        return rec, database
+    rec = triangulate(rec, database, images_dir, work / "triangulation", log)
+    if not conf.bundle_adjust:
+        return rec, database
+    if rec.num_points3D() == 0:
+        raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
+    for round_ in range(conf.max_rounds):
+        rec = bundle_adjust(rec, mode, conf.threads, log)
+        if round_ == conf.max_rounds - 1:
+            break
+        retri = triangulate(rec, database, images_dir, work / "triangulation", log)
+        logger.info("re-triangulation: %d -> %d track observations", observations(rec), observations(retri))
+        if observations(retri) < 1.02 * observations(rec):
+            break
+        rec = retri
     return rec, database

@@ -36,16 +36,14 @@ def cosine(progress: float, floor: float = 0.05) -> float:
 def lr_factor(group: str, it: int, conf: RefineConfig) -> float:
     """Field: linear warm-up, then cosine to 0.05x (NeuS). Pose: cosine to 0.05x, which the
     paper's constant rate does not need over 50k iterations but a short run does, to stop
-    Adam's jitter at the end. Intrinsics: zero until ``intrinsics.start``, then cosine."""
+    Adam's jitter at the end. Pose and intrinsics: zero until their ``start``, then cosine."""
     progress = it / max(conf.iters - 1, 1)
     if group == "field":
         if it < conf.warmup:
             return (it + 1) / conf.warmup
         return cosine((it - conf.warmup) / max(conf.iters - conf.warmup, 1))
-    if group == "intrinsics":
-        start = conf.intrinsics.start
-        return 0.0 if progress < start else cosine((progress - start) / max(1 - start, 1e-9))
-    return cosine(progress)
+    start = conf.intrinsics.start if group == "intrinsics" else conf.pose.start
+    return 0.0 if progress < start else cosine((progress - start) / max(1 - start, 1e-9))
 
 
 def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:

@@ -56,7 +56,7 @@ def test_report_is_complete(default_refine: dict):
     assert report["cameras"]["1"]["params_after_features"] != report["cameras"]["1"]["params_in"]
     assert report["final_losses"]["epipolar"] < 1.0  # px: the epipolar term converged
     assert len(report["loss_history"]) > 10
-    assert report["settings"]["iters"] == 1000
+    assert report["settings"]["iters"] == 500
     assert {"total", "load_and_features", "train", "per_iteration_ms"} <= set(report["timings_s"])
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])

@@ -1,0 +1,77 @@
+"""Pose error against a reference during a colporf refine, for the benchmarks' time-to-accuracy.
+
+``refine_logged`` runs ``colporf.refine.main`` and records the poses the trainer evaluates every
+``log_every`` iterations (its no-grad calls of the pose module), scored like ``colporf evaluate``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+
+import colporf.refine as cref
+from colporf.config import RefineConfig
+from colporf.evaluate import camera_poses
+from colporf.geometry import rotation_angle_deg
+from colporf.model import PoRFModel
+from colporf.trainer import TrainResult
+from colporf.writer import align_centres, sim3_apply
+
+
+def pose_errors(names: list[str], R: np.ndarray, C: np.ndarray, ref: dict) -> tuple[float, float]:
+    """Mean rotation (deg) / centre (reference units) error of camera-to-world (R, C) after Umeyama."""
+    R_g, C_g = np.stack([ref[n][0] for n in names]), np.stack([ref[n][1] for n in names])
+    R_a, C_a = sim3_apply(align_centres(C, C_g, robust=False), R, C)
+    return float(rotation_angle_deg(R_g, R_a).mean()), float(np.linalg.norm(C_a - C_g, axis=1).mean())
+
+
+def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, database: Path | None,
+                  reference: pycolmap.Reconstruction, show_progress: bool) -> tuple[list[dict], dict, float]:
+    """colporf refine with its trajectory: [{iteration, train_s, wall_s, rotation_deg, centre}], the
+    report, and the wall seconds of the whole refine. Entry 0 is the joint optimisation's start
+    (after the feature stage)."""
+    ref, traj, orig_train = camera_poses(reference), [], cref.train
+
+    def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
+        snaps = []
+        hook = model.pose.register_forward_hook(lambda _m, _i, o: None if torch.is_grad_enabled() else snaps.append(
+            tuple(x.detach().double().cpu().numpy() for x in o)))
+        try:
+            result = orig_train(model, conf, show_progress)
+        finally:
+            hook.remove()
+        # history entry `it` holds the poses after it + 1 optimiser steps; the last snapshot is the
+        # final pose() call after the loop (the same poses as the last entry)
+        its = [0] + [h["iteration"] + 1 for h in result.history]
+        train_s = [0.0] + [h["seconds"] for h in result.history]
+        snaps = [(model.scene.R0.double().cpu().numpy(), model.scene.C0.double().cpu().numpy())] + snaps[:-1]
+        if len(snaps) == len(its):
+            for it, ts, (R, C) in zip(its, train_s, snaps):
+                rot, cen = pose_errors(model.scene.names, R, C, ref)
+                traj.append({"iteration": it, "train_s": ts, "rotation_deg": rot, "centre": cen})
+        return result
+
+    cref.train, t0 = train_logged, time.perf_counter()
+    try:
+        cref.main(conf, sparse, images, out, database=database, overwrite=True, show_progress=show_progress)
+    finally:
+        cref.train = orig_train
+    wall = time.perf_counter() - t0
+    report = json.loads((out / "report.json").read_text())
+    for p in traj:  # reading, feature stage and scene tensors come before iteration 0
+        p["wall_s"] = report["timings_s"]["load_and_features"] + p["train_s"]
+    return traj, report, wall
+
+
+def time_to(traj: list[dict], bars: tuple[float, ...]) -> dict[str, dict | None]:
+    """Wall seconds and iteration at which the logged rotation error first reaches each bar."""
+    out = {}
+    for bar in bars:
+        hit = next((p for p in traj if p["rotation_deg"] <= bar), None)
+        out[f"{bar:g}"] = None if hit is None else {"wall_s": hit["wall_s"], "iteration": hit["iteration"]}
+    return out
