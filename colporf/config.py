@@ -88,7 +88,8 @@ class LossConfig:
 
 @dataclass
 class RefineConfig:
-    iters: int = 500  # training iterations (after the feature stage; more did not help on DTU scan65)
+    iters: int = 500  # joint-optimisation iterations: ~2 min for 49 images at 800x600 on 2 CPU cores
+    # (DTU scan65, row U: 0.188-0.192 deg; 1000 iterations gave 0.164-0.168 in 3.7 min)
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations

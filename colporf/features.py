@@ -1,4 +1,4 @@
-"""Feature geometry before the joint optimisation: denser SIFT tracks, then one bundle adjustment.
+"""Feature geometry before the joint optimisation: denser SIFT tracks, then bundle adjustment.
 
 Why this stage exists: COLMAP's mapper keeps the principal point at the image centre, and a
 principal-point shift is almost a per-camera rotation (the two differ by x^2/f^2 at the image
@@ -79,7 +79,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, mode: str, threads: int, log: Pa
     opts.refine_focal_length = opts.refine_principal_point = mode != "none"
     opts.refine_extra_params = mode == "all"
     opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY  # robust to the outliers SfM tracks keep (scan65: 0.21 vs 0.23 deg)
+    # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     with native_stderr_to(log):
         pycolmap.bundle_adjustment(out, opts)
     ids = sorted(i for i, im in rec.images.items() if im.has_pose)
