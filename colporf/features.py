@@ -120,8 +120,9 @@ def prepare(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, mode
         if round_ == conf.max_rounds - 1:
             break
         retri = triangulate(rec, database, images_dir, work / "triangulation", log)
-        logger.info("re-triangulation: %d -> %d track observations", observations(rec), observations(retri))
-        if observations(retri) < 1.02 * observations(rec):
+        seen, grown = observations(rec), observations(retri)
+        logger.info("re-triangulation: %d -> %d track observations", seen, grown)
+        if grown < 1.02 * seen:
             break
         rec = retri
     return rec, database

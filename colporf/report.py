@@ -12,6 +12,7 @@ import torch
 from . import __version__
 from .colmap_io import Project
 from .config import RefineConfig
+from .evaluate import camera_poses
 from .geometry import rotation_angle_deg
 from .scene import Normalisation
 from .trainer import TrainResult
@@ -22,10 +23,9 @@ def make_report(conf: RefineConfig, project: Project, rec: pycolmap.Reconstructi
                 seconds: float, load_seconds: float, device: torch.device) -> dict:
     """Everything a person needs to check a run: per-image changes, losses, settings, timings."""
     per_image = []
-    R_in = np.stack([rec.images[i].cam_from_world().inverse().rotation.matrix() for i in project.image_ids])
-    C_in = np.stack([rec.images[i].projection_center() for i in project.image_ids])
-    R_new = np.stack([final.images[i].cam_from_world().inverse().rotation.matrix() for i in project.image_ids])
-    C_new = np.stack([final.images[i].projection_center() for i in project.image_ids])
+    pose_in, pose_new = camera_poses(rec), camera_poses(final)
+    R_in, C_in = np.stack([pose_in[n][0] for n in project.names]), np.stack([pose_in[n][1] for n in project.names])
+    R_new, C_new = np.stack([pose_new[n][0] for n in project.names]), np.stack([pose_new[n][1] for n in project.names])
     rot = rotation_angle_deg(R_in, R_new)
     rot_ba = rotation_angle_deg(R_in, project.R_c2w)  # the feature stage's share of the change
     cen = np.linalg.norm(C_new - C_in, axis=1)
