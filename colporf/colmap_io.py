@@ -6,8 +6,6 @@ the file and the problem; nothing here writes to the inputs.
 
 from __future__ import annotations
 
-import shutil
-import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,24 +16,6 @@ import pycolmap
 from . import ColporfError, logger
 
 MODEL_FILES = ("cameras", "images", "points3D")
-VERIFIED = {
-    pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-    pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
-    pycolmap.TwoViewGeometryConfiguration.PLANAR,
-    pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
-    pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
-    pycolmap.TwoViewGeometryConfiguration.CALIBRATED_RIG,
-}
-
-
-@dataclass(frozen=True)
-class PairMatches:
-    """Verified inlier matches of one image pair, as COLMAP image coordinates (pixel centres +0.5)."""
-
-    image_id1: int
-    image_id2: int
-    xy1: np.ndarray  # [M x 2] float64
-    xy2: np.ndarray  # [M x 2] float64
 
 
 def model_format(sparse_dir: Path) -> str:
@@ -71,6 +51,13 @@ def read_model(sparse_dir: Path) -> pycolmap.Reconstruction:
             )
         if not np.all(np.isfinite(cam.params)) or cam.mean_focal_length() <= 0:
             raise ColporfError(f"camera {cam_id} has invalid parameters {list(cam.params)}")
+    names = [im.name for im in rec.images.values()]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})[0]
+        raise ColporfError(f"the model in {sparse_dir} has two images named {dup!r}")
+    for image in rec.images.values():
+        if image.has_pose and not (np.all(np.isfinite(image.cam_from_world().matrix()))):
+            raise ColporfError(f"image {image.name} has a non-finite pose in {sparse_dir}")
     for frame_id, frame in rec.frames.items():
         if frame.has_pose and len(frame.image_ids) > 1:
             raise ColporfError(
@@ -92,97 +79,31 @@ def find_database(sparse_dir: Path, database: Path | None) -> Path:
     )
 
 
-def private_database_copy(path: Path, work: Path) -> Path:
-    """Copy a COLMAP database (with its WAL file, if any) into ``work`` and check it there.
 
-    The original is never opened by SQLite: even a read-only connection to a WAL-mode
-    database creates -shm/-wal files beside it, and pycolmap upgrades old schemas on open.
-    """
-    if not path.is_file():
-        raise ColporfError(f"database {path} does not exist")
-    with open(path, "rb") as f:
-        if f.read(16) != b"SQLite format 3\x00":
-            raise ColporfError(f"database {path} is not an SQLite file")
-    copy = work / "database.db"
-    shutil.copyfile(path, copy)
-    wal = path.with_name(path.name + "-wal")
-    if wal.is_file():  # committed pages not yet checkpointed into the main file
-        shutil.copyfile(wal, work / "database.db-wal")
-    try:
-        with sqlite3.connect(copy) as con:
-            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-    except sqlite3.DatabaseError as e:
-        raise ColporfError(f"database {path} is not a readable SQLite file ({e})") from None
-    missing = {"cameras", "images", "keypoints", "two_view_geometries"} - tables
-    if missing:
-        raise ColporfError(f"{path} is not a COLMAP database (missing tables: {', '.join(sorted(missing))})")
-    return copy
+def stored_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """Image size kept for the photometric term: the longest side capped at ``max_size``
+    (COLMAP's ``max_image_size`` convention; 0 keeps the full resolution)."""
+    scale = min(1.0, max_size / max(width, height)) if max_size > 0 else 1.0
+    return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def read_matches(database: Path, rec: pycolmap.Reconstruction, min_inliers: int = 15) -> list[PairMatches]:
-    """Verified inlier matches between registered images, read from a COLMAP database.
+def read_images(images_dir: Path, names: list[str], sizes: list[tuple[int, int]], out: np.ndarray,
+                offsets: np.ndarray, show_progress: bool) -> None:
+    """Decode images into ``out`` ([sum w*h x 3] uint8 RGB, row-major from ``offsets``), area-
+    downscaled to ``sizes``. EXIF orientation is ignored, as COLMAP ignores it: the pixels
+    must be the ones its keypoints and cameras refer to."""
+    from tqdm import tqdm
 
-    The database must be a private copy (``private_database_copy``): pycolmap upgrades older
-    schemas on open. Database image ids are mapped onto the model by image name, so a model
-    whose ids were renumbered still finds its matches.
-    """
-    try:
-        db = pycolmap.Database.open(str(database))
-        try:
-            db_images = {im.image_id: im.name for im in db.read_all_images()}
-            pair_ids, geoms = db.read_two_view_geometries()
-            name_to_id = {im.name: im_id for im_id, im in rec.images.items() if im.has_pose}
-            keypoints: dict[int, np.ndarray] = {}
-
-            def xy(db_id: int) -> np.ndarray:
-                if db_id not in keypoints:
-                    keypoints[db_id] = db.read_keypoints(db_id)[:, :2].astype(np.float64)
-                return keypoints[db_id]
-
-            pairs = []
-            for pair_id, geom in zip(pair_ids, geoms):
-                id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-                m1, m2 = name_to_id.get(db_images.get(id1)), name_to_id.get(db_images.get(id2))
-                inl = np.asarray(geom.inlier_matches)
-                if m1 is None or m2 is None or geom.config not in VERIFIED or len(inl) < min_inliers:
-                    continue
-                pairs.append(PairMatches(m1, m2, xy(id1)[inl[:, 0]], xy(id2)[inl[:, 1]]))
-        finally:
-            db.close()
-    except ColporfError:
-        raise
-    except Exception as e:
-        raise ColporfError(f"cannot read matches from database {database}: {e}") from None
-    if not pairs:
-        raise ColporfError(
-            f"database {database} has no verified image pairs (two_view_geometries with >= {min_inliers}"
-            " inliers) between the model's registered images; run COLMAP matching first"
-        )
-    logger.info("read %d verified pairs from %s", len(pairs), database)
-    return pairs
-
-
-def read_images(images_dir: Path, rec: pycolmap.Reconstruction, image_ids: list[int]) -> dict[int, np.ndarray]:
-    """RGB float32 images in [0, 1], keyed by image id; sizes must match their cameras."""
-    if not images_dir.is_dir():
-        raise ColporfError(f"images folder {images_dir} does not exist")
-    out = {}
-    for image_id in image_ids:
-        image = rec.images[image_id]
-        path = images_dir / image.name
-        if not path.is_file():
-            raise ColporfError(f"image {image.name} (id {image_id}) of the model is missing from {images_dir}")
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    for k in tqdm(range(len(names)), desc="reading images", disable=not show_progress, dynamic_ncols=True):
+        path = images_dir / names[k]
+        bgr = cv2.imread(str(path), flags)
         if bgr is None:
-            raise ColporfError(f"cannot decode image {path}")
-        cam = rec.cameras[image.camera_id]
-        if bgr.shape[:2] != (cam.height, cam.width):
-            raise ColporfError(
-                f"image {image.name} is {bgr.shape[1]}x{bgr.shape[0]} but its camera {image.camera_id}"
-                f" is {cam.width}x{cam.height}"
-            )
-        out[image_id] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
-    return out
+            raise ColporfError(f"cannot decode image {path} (truncated or not an image?)")
+        w, h = sizes[k]
+        if bgr.shape[:2] != (h, w):
+            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
+        out[offsets[k]:offsets[k] + w * h] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -192,19 +113,79 @@ class Unprojection:
     With y = (uv - c) / f the distorted normalised coordinates under refined (f, c), the
     undistorted normalised coordinates are x = x0 + Gy (y - y0) + Gk dk, where y0 uses the
     initial parameters and dk is a change of the distortion parameters. Exact for
-    undistorted models (Gy = I, Gk empty); for distorted ones the neglected terms are
-    second order in the (small, bounded) intrinsics residual.
+    undistorted models (Gy = I, Gk zero); for distorted ones the neglected terms are
+    second order in the (small, bounded) intrinsics residual. ``valid`` marks points the
+    model unprojects to a unique ray (see ``cameras.valid_pixels``); the others are zeros.
     """
 
     x0: np.ndarray  # [P x 2]
     Gy: np.ndarray  # [P x 2 x 2]
-    Gk: np.ndarray  # [P x 2 x K], K = number of distortion parameters (0 unless asked for)
+    Gk: np.ndarray  # [P x 2 x K], K = distortion parameters exposed (0 unless asked for), zero-padded
+    valid: np.ndarray  # [P] bool
 
 
-def pixel_centres(width: int, height: int) -> np.ndarray:
-    """COLMAP image coordinates of all pixel centres, row-major [H*W x 2]: (col + 0.5, row + 0.5)."""
-    cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    return np.stack([cols.ravel(), rows.ravel()], axis=1)
+class Unprojector:
+    """Exact unprojection (pycolmap) with numerical Jacobians, for any points of any camera.
+
+    Computed for the points asked for: sampled pixels each iteration, matched keypoints once.
+    Nothing is tabulated per pixel, so memory does not grow with resolution or camera count.
+    """
+
+    def __init__(self, cameras: list[pycolmap.Camera], num_dist: int):
+        self.cameras = cameras
+        self.num_dist = num_dist
+        self._shifted: dict[int, list[tuple[pycolmap.Camera, pycolmap.Camera]]] = {}
+
+    def _distortion_pairs(self, k: int) -> list[tuple[pycolmap.Camera, pycolmap.Camera]]:
+        if k not in self._shifted:
+            cam, pairs = self.cameras[k], []
+            for idx in list(cam.extra_params_idxs())[: self.num_dist]:
+                shifted = []
+                for sign in (1, -1):
+                    c = pycolmap.Camera(cam.todict())
+                    params = np.array(c.params)
+                    params[idx] += sign * STEP
+                    c.params = params
+                    shifted.append(c)
+                pairs.append((shifted[0], shifted[1]))
+            self._shifted[k] = pairs
+        return self._shifted[k]
+
+    def __call__(self, cam_index: np.ndarray, uv: np.ndarray) -> Unprojection:
+        from .cameras import valid_pixels
+
+        n = len(uv)
+        x0, valid = np.zeros((n, 2)), np.zeros(n, bool)
+        Gy, Gk = np.zeros((n, 2, 2)), np.zeros((n, 2, self.num_dist))
+        for k in np.unique(cam_index):
+            sel = np.nonzero(cam_index == k)[0]
+            cam, p = self.cameras[k], np.ascontiguousarray(uv[sel], dtype=np.float64)
+            ok = valid_pixels(cam, p)
+            with np.errstate(invalid="ignore"):
+                x = cam.cam_from_img(p)
+            x0[sel] = np.where(ok[:, None], x, 0.0)
+            valid[sel] = ok
+            if not len(cam.extra_params_idxs()):
+                Gy[sel] = np.eye(2)
+                continue
+            f, _ = pinhole_params(cam)
+            for j in range(2):
+                step = np.zeros(2)
+                step[j] = STEP * f[j]
+                with np.errstate(invalid="ignore"):
+                    d = (cam.cam_from_img(p + step) - cam.cam_from_img(p - step)) / (2 * STEP)
+                Gy[sel, :, j] = np.where(ok[:, None], d, 0.0)
+            for j, (plus, minus) in enumerate(self._distortion_pairs(k)):
+                with np.errstate(invalid="ignore"):
+                    d = (plus.cam_from_img(p) - minus.cam_from_img(p)) / (2 * STEP)
+                Gk[sel, :, j] = np.where(ok[:, None], d, 0.0)
+        bad = ~np.all(np.isfinite(Gy.reshape(n, -1)), 1) | ~np.all(np.isfinite(Gk.reshape(n, -1)), 1)
+        valid &= ~bad
+        Gy[bad], Gk[bad] = 0.0, 0.0
+        return Unprojection(x0, Gy, Gk, valid)
+
+
+STEP = 1e-4  # Jacobian step in normalised units: well inside the linear range, far above round-off
 
 
 def pinhole_params(cam: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -213,101 +194,63 @@ def pinhole_params(cam: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
             np.array([cam.principal_point_x, cam.principal_point_y], dtype=np.float64))
 
 
-def unprojection(cam: pycolmap.Camera, uv: np.ndarray, with_distortion: bool) -> Unprojection:
-    """Unproject image points through the camera model, with numerical Jacobians by pycolmap."""
-    uv = np.ascontiguousarray(uv, dtype=np.float64)
-    x0 = cam.cam_from_img(uv)
-    if not np.all(np.isfinite(x0)):
-        raise ColporfError(f"camera {cam.camera_id} ({cam.model_name}) cannot unproject all its pixels")
-    extra = list(cam.extra_params_idxs())
-    if not extra:
-        Gy = np.broadcast_to(np.eye(2), (len(uv), 2, 2)).copy()
-        return Unprojection(x0, Gy, np.zeros((len(uv), 2, 0)))
-    f, _ = pinhole_params(cam)
-    h = 1e-4  # in normalised units: well inside the linear range, far above round-off
-    Gy = np.empty((len(uv), 2, 2))
-    for j in range(2):
-        step = np.zeros(2)
-        step[j] = h * f[j]
-        Gy[:, :, j] = (cam.cam_from_img(uv + step) - cam.cam_from_img(uv - step)) / (2 * h)
-    Gk = np.zeros((len(uv), 2, len(extra) if with_distortion else 0))
-    if with_distortion:
-        for j, idx in enumerate(extra):
-            shifted = []
-            for sign in (1, -1):
-                c = pycolmap.Camera(cam.todict())
-                params = np.array(c.params)
-                params[idx] += sign * h
-                c.params = params
-                shifted.append(c.cam_from_img(uv))
-            Gk[:, :, j] = (shifted[0] - shifted[1]) / (2 * h)
-    return Unprojection(x0, Gy, Gk)
+@dataclass(frozen=True)
+class Matches:
+    """Verified inlier matches of the registered images, as indices into per-image keypoints."""
+
+    pairs: list[tuple[int, int]]  # image ids
+    index: list[np.ndarray]  # per pair [M x 2] keypoint indices into the two images' keypoints
+    keypoints: dict[int, np.ndarray]  # image id -> [K x 2] COLMAP image coordinates (float64)
+
+
+def read_matches(database: Path, image_ids: list[int], min_inliers: int = 15) -> Matches:
+    """Verified inlier matches between ``image_ids`` from a workspace database (the model's ids)."""
+    from .workspace import VERIFIED
+
+    wanted = set(image_ids)
+    db = pycolmap.Database.open(str(database))
+    try:
+        pair_ids, geoms = db.read_two_view_geometries()
+        pairs, index = [], []
+        for pair_id, geom in zip(pair_ids, geoms):
+            id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
+            inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
+            if id1 in wanted and id2 in wanted and geom.config in VERIFIED and len(inl) >= min_inliers:
+                pairs.append((id1, id2))
+                index.append(inl.astype(np.int64))
+        used = {i for p in pairs for i in p}
+        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in used}
+    finally:
+        db.close()
+    if not pairs:
+        raise ColporfError(f"the database {database.name} has no verified image pairs left between the registered images")
+    logger.info("read %d verified pairs from %s", len(pairs), database.name)
+    return Matches(pairs, index, keypoints)
 
 
 @dataclass(frozen=True)
-class CameraData:
-    """A COLMAP camera reduced to what training needs."""
+class ImageStore:
+    """Images for the photometric term, compact: uint8 RGB, one flat row-major block.
 
-    camera_id: int
-    width: int
-    height: int
-    f0: np.ndarray  # [2]
-    c0: np.ndarray  # [2]
-    shared_focal: bool
-    pixels: Unprojection  # all pixel centres, row-major
+    Pixel (col, row) of stored image k covers the COLMAP image coordinates around
+    ((col + 0.5) * scale[k, 0], (row + 0.5) * scale[k, 1]) of its full-resolution camera.
+    """
 
-
-@dataclass(frozen=True)
-class Project:
-    """A COLMAP project as plain arrays, images ordered by name. Poses are camera-to-world."""
-
-    image_ids: list[int]
-    names: list[str]
-    camera_ids: list[int]  # per image
-    R_c2w: np.ndarray  # [N x 3 x 3]
-    centres: np.ndarray  # [N x 3]
-    cameras: dict[int, CameraData]
-    points: np.ndarray  # [P x 3] sparse points
-    images: list[np.ndarray]  # RGB float32 [H x W x 3] per image
-    pairs: list[tuple[int, int]]  # image indices per verified pair
-    kp1: list[Unprojection]  # per pair
-    kp2: list[Unprojection]
-    uv1: list[np.ndarray]
-    uv2: list[np.ndarray]
+    pixels: np.ndarray  # [sum w*h x 3] uint8
+    offsets: np.ndarray  # [N] start of each image
+    sizes: np.ndarray  # [N x 2] stored (w, h)
+    scale: np.ndarray  # [N x 2] full size / stored size
 
 
-def load_project(rec: pycolmap.Reconstruction, images_dir: Path, database: Path,
-                 with_distortion: bool) -> Project:
-    """Everything training needs from a checked model, its images and a private database copy."""
-    image_ids = sorted((i for i, im in rec.images.items() if im.has_pose), key=lambda i: rec.images[i].name)
-    images = read_images(images_dir, rec, image_ids)
-    pairs = read_matches(database, rec)
-    index = {image_id: k for k, image_id in enumerate(image_ids)}
-    poses = [rec.images[i].cam_from_world().inverse() for i in image_ids]
-    cameras = {}
-    for cam_id in sorted({rec.images[i].camera_id for i in image_ids}):
-        cam = rec.cameras[cam_id]
-        f0, c0 = pinhole_params(cam)
-        cameras[cam_id] = CameraData(
-            cam_id, cam.width, cam.height, f0, c0, len(cam.focal_length_idxs()) == 1,
-            unprojection(cam, pixel_centres(cam.width, cam.height), with_distortion),
-        )
-
-    def unproj(image_id: int, uv: np.ndarray) -> Unprojection:
-        return unprojection(rec.cameras[rec.images[image_id].camera_id], uv, with_distortion)
-
-    return Project(
-        image_ids=image_ids,
-        names=[rec.images[i].name for i in image_ids],
-        camera_ids=[rec.images[i].camera_id for i in image_ids],
-        R_c2w=np.stack([p.rotation.matrix() for p in poses]),
-        centres=np.stack([p.translation for p in poses]),
-        cameras=cameras,
-        points=np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3),
-        images=[images[i] for i in image_ids],
-        pairs=[(index[p.image_id1], index[p.image_id2]) for p in pairs],
-        kp1=[unproj(p.image_id1, p.xy1) for p in pairs],
-        kp2=[unproj(p.image_id2, p.xy2) for p in pairs],
-        uv1=[p.xy1 for p in pairs],
-        uv2=[p.xy2 for p in pairs],
-    )
+def load_images(rec: pycolmap.Reconstruction, image_ids: list[int], images_dir: Path, max_size: int,
+                show_progress: bool) -> ImageStore:
+    """Decode the registered images once, downscaled to ``max_size`` (the longest side)."""
+    full = [(rec.cameras[rec.images[i].camera_id].width, rec.cameras[rec.images[i].camera_id].height)
+            for i in image_ids]
+    sizes = np.array([stored_size(w, h, max_size) for w, h in full], dtype=np.int64)
+    counts = sizes[:, 0] * sizes[:, 1]
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    pixels = np.empty((int(counts.sum()), 3), np.uint8)
+    read_images(images_dir, [rec.images[i].name for i in image_ids], [tuple(s) for s in sizes], pixels, offsets,
+                show_progress)
+    return ImageStore(pixels, offsets, sizes, np.asarray(full, np.float64) / sizes)

@@ -41,6 +41,12 @@ class FeatureConfig:
     densify: bool = True  # re-extract denser SIFT (private copy) and match it on the verified pairs
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
+    max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
+    chunk_images: int = 8  # images per extraction call (progress granularity)
+    chunk_pairs: int = 64  # image pairs per matching call (progress granularity)
+    min_images: int = 3  # a camera group refines its intrinsics only if seen in this many images
+    min_obs_focal: int = 300  # ... and with this many triangulated observations (focal, principal point)
+    min_obs_distortion: int = 3000  # observations before distortion is freed too
     bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
     max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA
@@ -67,6 +73,8 @@ class FieldConfig:
 @dataclass
 class RenderConfig:
     rays: int = 512  # rays per iteration, drawn from several images
+    max_image_size: int = 1600  # longest side of the images kept for the photometric term (area-
+    # downscaled, uint8: 5.8 MB per 12 MP photo); rays still use the full-resolution cameras; 0 = full
     images_per_batch: int = 8  # images the rays are drawn from
     samples: int = 48  # stratified samples inside the unit sphere
     samples_outside: int = 16  # samples outside it, uniform in inverse depth (contracted region)

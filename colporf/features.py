@@ -7,36 +7,58 @@ multi-view tracks and a robust loss do. DTU scan65, mean rotation error after on
 principal point and distortion free: 0.368 deg on the mapper's 3.3k tracks with a squared loss
 (COLMAP's), 0.220 with a Cauchy loss, 0.187 on the 7.8k tracks of denser SIFT with a Cauchy loss.
 
-Everything runs on the private database copy; the user's database is never touched.
+Intrinsics are refined per physical camera (:mod:`colporf.cameras`), only as far as the
+evidence supports, and a bundle adjustment that leaves a camera model non-invertible where it
+was invertible is undone. Everything runs on the private workspace; the user's database is never
+touched.
 """
 
 from __future__ import annotations
 
-import sqlite3
+import shutil
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from . import ColporfError, logger
-from .colmap_io import read_matches
+from .cameras import (CameraGroup, apply_groups, group_cameras, image_observations, invertible_fraction,
+                      regrouped, set_freedom)
 from .config import FeatureConfig
+from .workspace import Workspace, registered_ids
 from .writer import align_centres, native_stderr_to, triangulate
 
 
-def matched_pairs(database: Path, rec: pycolmap.Reconstruction) -> list[tuple[str, str]]:
-    """Image-name pairs the user's matching verified: the covisibility graph the denser features reuse."""
-    return [(rec.images[p.image_id1].name, rec.images[p.image_id2].name) for p in read_matches(database, rec)]
+@dataclass
+class FeatureResult:
+    """The start of the joint optimisation (workspace names), the database its epipolar term
+    reads, the camera groups and what happened, for the report."""
+
+    rec: pycolmap.Reconstruction
+    database: Path
+    groups: list[CameraGroup]
+    log: list[dict] = field(default_factory=list)
 
 
-def densify(database: Path, images_dir: Path, rec: pycolmap.Reconstruction, conf: FeatureConfig,
-            work: Path, log: Path) -> Path:
-    """A new database beside ``database`` with denser SIFT features of the model's images, matched
-    and verified on the pairs the original already verified. Images, cameras and ids are kept."""
-    pairs = matched_pairs(database, rec)
-    dense = work / "database_dense.db"
-    with sqlite3.connect(database) as src, sqlite3.connect(dense) as dst:
-        src.backup(dst)  # a consistent copy, WAL pages included
+def verified_pairs(database: Path) -> list[tuple[int, int]]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        pair_ids, geoms = db.read_two_view_geometries()
+    finally:
+        db.close()
+    return [pycolmap.pair_id_to_image_pair(p) for p, g in zip(pair_ids, geoms) if len(g.inlier_matches)]
+
+
+def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) -> Path:
+    """A new workspace database with denser SIFT features of the registered images, matched and
+    verified on the pairs the user's database verified (so its cost grows with those pairs).
+    Extraction and matching run in chunks, for progress with a time estimate."""
+    pairs = verified_pairs(ws.database)
+    dense = ws.root / "database_dense.db"
+    shutil.copyfile(ws.database, dense)
     db = pycolmap.Database.open(str(dense))
     try:
         for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_descriptors, db.clear_keypoints):
@@ -45,50 +67,85 @@ def densify(database: Path, images_dir: Path, rec: pycolmap.Reconstruction, conf
         db.close()
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
+    extract.max_image_size = conf.max_image_size
     extract.sift.max_num_features, extract.sift.peak_threshold = conf.max_features, conf.peak_threshold
     match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
     match.use_gpu, match.num_threads = False, conf.threads
     verify.ransac.random_seed = 0
-    pairing = pycolmap.ImportedPairingOptions()
-    pairing.match_list_path = str(work / "pairs.txt")
-    (work / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    names = [ws.rec.images[i].name for i in registered_ids(ws.rec)]
     try:
         with native_stderr_to(log):
-            pycolmap.extract_features(dense, images_dir, image_names=names, extraction_options=extract,
-                                      device=pycolmap.Device.cpu)
-            pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
-                                       verification_options=verify, device=pycolmap.Device.cpu)
+            for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
+                          disable=not show_progress, dynamic_ncols=True):
+                pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
+                                          extraction_options=extract, device=pycolmap.Device.cpu)
+            for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
+                          disable=not show_progress, dynamic_ncols=True):
+                pairing = pycolmap.ImportedPairingOptions()
+                pairing.match_list_path = str(ws.root / "pairs.txt")
+                (ws.root / "pairs.txt").write_text("".join(
+                    f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
+                pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
+                                           verification_options=verify, device=pycolmap.Device.cpu)
     except Exception as e:
         raise ColporfError(f"denser feature extraction/matching failed: {e} (see {log.name})") from None
     db = pycolmap.Database.open(str(dense))
     try:
-        n_kp = sum(db.num_keypoints_for_image(i) for i in rec.images if db.exists_image(i))
+        n_kp = sum(db.num_keypoints_for_image(i) for i in ws.names if db.exists_keypoints(i))
         n_pairs = db.num_verified_image_pairs()
     finally:
         db.close()
-    logger.info("denser SIFT: %d keypoints in %d images, %d verified pairs", n_kp, len(names), n_pairs)
+    logger.info("denser SIFT: %d keypoints in %d images, %d of %d pairs verified", n_kp, len(names), n_pairs,
+                len(pairs))
     return dense
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, mode: str, threads: int, log: Path) -> pycolmap.Reconstruction:
-    """pycolmap's global BA on a copy: poses and points, plus the intrinsics ``mode`` frees
-    ('focal-pp': focal and principal point; 'all': distortion too). The result is put back onto
-    the input's camera centres by a Sim(3), so its frame is the user's."""
-    out, opts = pycolmap.Reconstruction(rec), pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = opts.refine_principal_point = mode != "none"
-    opts.refine_extra_params = mode == "all"
+def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int) -> None:
+    """One pycolmap BA (Cauchy loss) on ``rec`` in place: poses and points, plus what ``free``
+    says for every camera not in ``constant``."""
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = free != "none"
+    opts.refine_extra_params = free == "all"
     opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
     # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    for cam_id in constant:
+        config.set_constant_cam_intrinsics(cam_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
+                  log: Path) -> pycolmap.Reconstruction:
+    """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
+    ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
+    and no points. Groups a round left non-invertible get their distortion back and stay fixed."""
+    grouped = regrouped(rec, groups)
+    grouped.update_point_3d_errors()
+    error_before = grouped.compute_mean_reprojection_error()
+    before = {g.camera_ids[0]: invertible_fraction(g.camera) for g in groups}
     with native_stderr_to(log):
-        pycolmap.bundle_adjustment(out, opts)
-    ids = sorted(i for i, im in rec.images.items() if im.has_pose)
+        tiers = [t for t in ("all", "focal-pp") if any(g.free == t for g in groups)] or ["none"]
+        for tier in tiers:
+            _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free != tier}, threads)
+    for g in groups:
+        cam = grouped.cameras[g.camera_ids[0]]
+        if invertible_fraction(cam) < before[g.camera_ids[0]] - 1e-9:
+            logger.warning("bundle adjustment made camera %d's distortion non-invertible; its intrinsics are kept",
+                           g.camera_ids[0])
+            cam.params = g.camera.params
+            g.free = "none"
+    out = apply_groups(rec, grouped, groups)
+    ids = registered_ids(rec)
     src = np.stack([out.images[i].projection_center() for i in ids])
     tgt = np.stack([rec.images[i].projection_center() for i in ids])
     out.transform(align_centres(src, tgt, robust=False))
-    logger.info("bundle adjustment (%s): mean reprojection error %.3f -> %.3f px", mode,
-                rec.compute_mean_reprojection_error(), out.compute_mean_reprojection_error())
+    grouped.update_point_3d_errors()
+    logger.info("bundle adjustment: mean reprojection error %.3f -> %.3f px", error_before,
+                grouped.compute_mean_reprojection_error())
     return out
 
 
@@ -96,8 +153,7 @@ def observations(rec: pycolmap.Reconstruction) -> int:
     return sum(p.track.length() for p in rec.points3D.values())
 
 
-def prepare(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, mode: str, conf: FeatureConfig,
-            work: Path, log: Path) -> tuple[pycolmap.Reconstruction, Path]:
+def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progress: bool) -> FeatureResult:
     """The start of the joint optimisation and the database its epipolar term reads.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
@@ -106,23 +162,37 @@ def prepare(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, mode
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
     with better poses recovers more (30k, then 45k observations: 0.39 deg).
     """
+    rec, database = ws.rec, ws.database
+    groups = group_cameras(rec, registered_ids(rec))
     if conf.densify:
-        database = densify(database, images_dir, rec, conf, work, log)
+        database = densify(ws, conf, log, show_progress)
     if not (conf.densify or conf.bundle_adjust):
-        return rec, database
-    rec = triangulate(rec, database, images_dir, work / "triangulation", log)
+        return FeatureResult(rec, database, groups)
+    t0 = time.perf_counter()
+    tri = triangulate(rec, database, ws.images, ws.root / "triangulation", log)
+    history = [{"round": 0, "observations": observations(tri), "seconds": time.perf_counter() - t0}]
+    logger.info("triangulation with the input poses: %d points, %d observations", tri.num_points3D(),
+                observations(tri))
     if not conf.bundle_adjust:
-        return rec, database
-    if rec.num_points3D() == 0:
+        return FeatureResult(tri, database, groups, history)
+    if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
-    for round_ in range(conf.max_rounds):
-        rec = bundle_adjust(rec, mode, conf.threads, log)
-        if round_ == conf.max_rounds - 1:
+    set_freedom(groups, image_observations(tri), mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
+    shared = sum(len(g.camera_ids) > 1 for g in groups)
+    logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),
+                shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))
+    rounds = tqdm(range(conf.max_rounds), desc="bundle adjustment rounds", disable=not show_progress,
+                  dynamic_ncols=True)
+    for round_ in rounds:
+        posed = bundle_adjust(tri, groups, conf.threads, log)
+        retri = triangulate(posed, database, ws.images, ws.root / "triangulation", log)
+        seen, grown = observations(tri), observations(retri)
+        history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})
+        logger.info("round %d: re-triangulation %d -> %d track observations", round_ + 1, seen, grown)
+        if grown < seen:  # the round lost tracks: keep the previous one
             break
-        retri = triangulate(rec, database, images_dir, work / "triangulation", log)
-        seen, grown = observations(rec), observations(retri)
-        logger.info("re-triangulation: %d -> %d track observations", seen, grown)
+        tri = retri
         if grown < 1.02 * seen:
             break
-        rec = retri
-    return rec, database
+    rounds.close()
+    return FeatureResult(tri, database, groups, history)

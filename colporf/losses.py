@@ -7,8 +7,9 @@ from torch import Tensor
 from .geometry import fundamental, sampson_sq
 
 
-def colour_l1(pred: Tensor, target: Tensor) -> Tensor:
-    return (pred - target).abs().sum(-1).mean()
+def colour_l1(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """L1 over RGB, mean over the rays whose pixel the camera model can unproject."""
+    return ((pred - target).abs().sum(-1) * valid).sum() / valid.sum().clamp_min(1)
 
 
 def eikonal(grad: Tensor) -> Tensor:

@@ -31,7 +31,7 @@ class PoRFModel(nn.Module):
         self.scene = scene
         self.conf = conf
         self.pose = make_pose_model(scene.R0, scene.C0, conf.pose)
-        self.intrinsics = IntrinsicsResidual(scene.cameras, conf.intrinsics)
+        self.intrinsics = IntrinsicsResidual(scene, conf.intrinsics)
         self.field = SceneField(conf.field)
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -41,35 +41,28 @@ class PoRFModel(nn.Module):
             groups["intrinsics"] = list(self.intrinsics.parameters())
         return groups
 
-    def keypoints(self, which: int, idx: Tensor, cam: Tensor, f: Tensor, c: Tensor, dk: list[Tensor]) -> Tensor:
+    def keypoints(self, idx: Tensor, cam: Tensor, f: Tensor, c: Tensor, dk: Tensor) -> Tensor:
         """Undistorted pixel coordinates (refined pinhole) of flat keypoint indices ``idx``."""
         s = self.scene
-        table, uv = (s.kp1, s.uv1) if which == 1 else (s.kp2, s.uv2)
-        x = torch.empty(*idx.shape, 2, device=idx.device)
-        for k, camera in enumerate(s.cameras):
-            sel = cam == k
-            if not sel.any():
-                continue
-            i = idx[sel]
-            x[sel] = undistorted_normalised(table.x0[i], table.Gy[i], table.Gk[i], uv[i], f[k], c[k],
-                                            camera.f0, camera.c0, dk[k])
+        x = undistorted_normalised(s.kp.x0[idx], s.kp.Gy[idx], s.kp.Gk[idx], s.kp_uv[idx], f[cam], c[cam],
+                                   s.f0[cam], s.c0[cam], dk[cam])
         return x * f[cam] + c[cam]
 
-    def epipolar(self, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: list[Tensor],
+    def epipolar(self, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: Tensor,
                  gen: torch.Generator) -> tuple[Tensor, Tensor]:
         """PoRF epipolar loss on random pairs; depends on poses and intrinsics only."""
         s, lc = self.scene, self.conf.loss
-        dev = s.rgb.device
+        dev = s.match_a.device
         n = len(s.pair_i)
         pairs = torch.randperm(n, generator=gen, device=dev)[: min(lc.pairs, n)]
         u = torch.rand(len(pairs), lc.matches, generator=gen, device=dev)
-        idx = s.pair_offset[pairs, None] + (u * s.pair_count[pairs, None]).long()
+        m = s.pair_offset[pairs, None] + (u * s.pair_count[pairs, None]).long()
         i, j = s.pair_i[pairs], s.pair_j[pairs]
-        ci, cj = s.cam_index[i], s.cam_index[j]
-        x1 = self.keypoints(1, idx, ci[:, None].expand_as(idx), f, c, dk)
-        x2 = self.keypoints(2, idx, cj[:, None].expand_as(idx), f, c, dk)
+        ci, cj = s.cam_index[i][:, None].expand_as(m), s.cam_index[j][:, None].expand_as(m)
+        x1 = self.keypoints(s.match_a[m], ci, f, c, dk)
+        x2 = self.keypoints(s.match_b[m], cj, f, c, dk)
         K = intrinsic_matrix(f, c)
-        return losses.epipolar(x1, x2, R[i], C[i], K[ci], R[j], C[j], K[cj], lc.threshold)
+        return losses.epipolar(x1, x2, R[i], C[i], K[s.cam_index[i]], R[j], C[j], K[s.cam_index[j]], lc.threshold)
 
     def forward(self, gen: torch.Generator) -> dict[str, Tensor]:
         """Loss terms of one iteration: ``colour``, ``eikonal``, ``epipolar``, ``prior``,
@@ -79,7 +72,7 @@ class PoRFModel(nn.Module):
         f, c, dk = self.intrinsics()
         rays = sample_rays(self.scene, R, C, f, c, dk, self.conf.render, gen)
         out = render(self.field, rays.origins, rays.dirs, self.conf.render, gen)
-        terms = {"colour": losses.colour_l1(out["rgb"], rays.rgb)}
+        terms = {"colour": losses.colour_l1(out["rgb"], rays.rgb, rays.valid)}
         pts = out["points"].detach()
         n_eik = self.conf.render.eikonal_points
         sel = torch.randint(len(pts), (n_eik // 2,), generator=gen, device=pts.device)

@@ -1,8 +1,12 @@
 """colporf refine: a COLMAP project in, a refined COLMAP model (and report.json) out.
 
+Stages: check everything (model, database, images) and build the private workspace; feature
+stage (denser SIFT + bundle adjustment); joint PoRF optimisation; re-triangulation. After each
+stage the user's own verified matches are triangulated with its cameras (:mod:`colporf.evidence`);
+a stage that makes their reprojection error higher or loses observations is not kept.
+
 OUT_DIR is assembled in a sibling staging folder and moved into place at the end, so it is
-written whole or not at all; the database is read from a private copy, so the inputs stay
-byte-identical.
+written whole or not at all; the inputs are only read.
 """
 
 from __future__ import annotations
@@ -14,17 +18,20 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import torch
 
 from . import ColporfError, logger
-from .colmap_io import find_database, load_project, model_format, private_database_copy, read_model
+from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
+from .evidence import Evidence, evidence
 from .features import prepare
 from .model import PoRFModel
 from .report import make_report, plot_report
 from .scene import build_scene
 from .trainer import train
+from .workspace import build_workspace, to_user_names
 from .writer import align_centres, refined_camera, sim3_apply, to_world, triangulate, updated_model
 
 
@@ -47,6 +54,17 @@ def check_output(out: Path, inputs: list[Path], overwrite: bool) -> None:
             raise ColporfError(f"output {out} overlaps the input {p}; choose another folder")
 
 
+def gate(name: str, new: Evidence, ref: Evidence, stages: dict) -> bool:
+    """Keep a stage only if it is not worse on the user's matches; record the decision."""
+    kept = new.not_worse_than(ref)
+    stages[name] = {"evidence": new.to_dict(), "kept": kept}
+    if not kept:
+        logger.warning("%s not kept: on the database's verified matches it gives %.3f px / %d observations,"
+                       " against %.3f px / %d before it", name, new.mean_reprojection_error_px, new.observations,
+                       ref.mean_reprojection_error_px, ref.observations)
+    return kept
+
+
 def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None = None,
          overwrite: bool = False, show_progress: bool = True) -> pycolmap.Reconstruction:
     """Refine the model in ``sparse_dir`` and write it, with ``report.json``, to ``out_dir``."""
@@ -60,31 +78,54 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     torch.manual_seed(conf.seed)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.colporf-", dir=out_dir.parent))
+    timings: dict[str, float] = {}
     try:
-        (staging / "work").mkdir()
-        db_copy = private_database_copy(database, staging / "work")
-        start, db_copy = prepare(rec, db_copy, images_dir, conf.intrinsics.mode, conf.features,
-                                 staging / "work", staging / "colmap.log")
-        project = load_project(start, images_dir, db_copy, with_distortion=conf.intrinsics.mode == "all")
-        scene = build_scene(project).to(device)
-        t_load = time.perf_counter() - t0
+        log = staging / "colmap.log"
+        ws = build_workspace(rec, images_dir, database, staging / "work")
+        image_ids = sorted(ws.names, key=ws.names.get)
+        images = load_images(rec, image_ids, images_dir, conf.render.max_image_size, show_progress)
+        timings["check_and_load"] = time.perf_counter() - t0
+        ev_in = evidence(ws.rec, ws, log)
+        stages: dict = {"input": {"evidence": ev_in.to_dict(), "kept": True}}
+        logger.info("input cameras on the database's matches: %.3f px, %d observations",
+                    ev_in.mean_reprojection_error_px, ev_in.observations)
+
+        t = time.perf_counter()
+        feat = prepare(ws, conf.intrinsics.mode, conf.features, log, show_progress)
+        start, ev_start = feat.rec, ev_in
+        if conf.features.bundle_adjust:
+            ev_feat = evidence(start, ws, log)
+            if gate("feature_stage", ev_feat, ev_in, stages):
+                ev_start = ev_feat
+            else:
+                start = ws.rec
+        timings["feature_stage"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        matches = read_matches(feat.database, image_ids)
+        scene = build_scene(start, image_ids, images, matches, feat.groups, conf.intrinsics.mode == "all").to(device)
+        del images
         model = PoRFModel(scene, conf).to(device)
         result = train(model, conf, show_progress=show_progress)
-
         R_w, C_w = to_world(scene.norm, result.R, result.C)
-        sim = align_centres(C_w, project.centres, robust=True)
+        centres = np.stack([start.images[i].projection_center() for i in image_ids])
+        sim = align_centres(C_w, centres, robust=True)
         R_out, C_out = sim3_apply(sim, R_w, C_w)
         cameras = {}
         if conf.intrinsics.mode != "none":
-            for k, cam in enumerate(scene.cameras):
-                cameras[cam.camera_id] = refined_camera(start.cameras[cam.camera_id], result.focal[k], result.pp[k],
-                                                        result.dist_delta[k])
-        posed = updated_model(rec, project.image_ids, R_out, C_out, cameras)
-        final = triangulate(posed, db_copy, images_dir, staging / "work" / "triangulation", staging / "colmap.log")
-        shutil.rmtree(staging / "work")
+            for k, cam_id in enumerate(scene.camera_ids):
+                cameras[cam_id] = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k],
+                                                 result.dist_delta[k])
+        posed = updated_model(start, image_ids, R_out, C_out, cameras)
+        chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages) else start
+        timings["joint_stage"] = time.perf_counter() - t
+
+        final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
+        shutil.rmtree(ws.root)
         (final.write_binary if fmt == "bin" else final.write_text)(str(staging))
-        report = make_report(conf, project, rec, start, final, result, sim, scene.norm,
-                             time.perf_counter() - t0, t_load, device)
+        timings["total"] = time.perf_counter() - t0
+        report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
+                             timings, device)
         (staging / "report.json").write_text(json.dumps(report, indent=1))
         plot_report(report, staging / "report.png")
         if out_dir.exists():  # --overwrite: swap only once the new model is complete

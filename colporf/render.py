@@ -27,39 +27,39 @@ from .scene import Scene
 class RayBatch:
     origins: Tensor  # [R x 3]
     dirs: Tensor  # [R x 3] unit
-    rgb: Tensor  # [R x 3] target colours
+    rgb: Tensor  # [R x 3] target colours in [0, 1]
     image: Tensor  # [R] image index
+    valid: Tensor  # [R] bool: the camera model unprojects this pixel (else it takes no part in the loss)
 
 
-def pixel_rays(scene: Scene, image: Tensor, pix: Tensor, R: Tensor, C: Tensor, f: Tensor, c: Tensor,
-               dk: list[Tensor]) -> tuple[Tensor, Tensor]:
-    """World rays (origins, unit dirs) [R x 3] for flat pixel indices ``pix`` of images ``image``."""
-    cam_of_ray = scene.cam_index[image]
-    x = torch.empty(len(pix), 2, device=pix.device)
-    for k, cam in enumerate(scene.cameras):  # a handful of cameras at most
-        sel = (cam_of_ray == k).nonzero()[:, 0]
-        if not len(sel):
-            continue
-        p = pix[sel]
-        uv = torch.stack([p % cam.width, torch.div(p, cam.width, rounding_mode="floor")], -1).float() + 0.5
-        t = cam.pixels
-        x[sel] = undistorted_normalised(t.x0[p], t.Gy[p], t.Gk[p], uv, f[k], c[k], cam.f0, cam.c0, dk[k])
+def camera_rays(scene: Scene, image: Tensor, uv: Tensor, R: Tensor, C: Tensor, f: Tensor, c: Tensor,
+                dk: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """World rays (origins, unit dirs) [R x 3] and validity [R] of COLMAP image points ``uv``
+    [R x 2] of images ``image``, under the refined poses and per-camera intrinsics."""
+    cam = scene.cam_index[image]
+    u = scene.unproject(cam.cpu().numpy(), uv.double().cpu().numpy())
+    dev = uv.device
+    x0, Gy, Gk = (torch.as_tensor(a, dtype=torch.float32, device=dev) for a in (u.x0, u.Gy, u.Gk))
+    x = undistorted_normalised(x0, Gy, Gk, uv, f[cam], c[cam], scene.f0[cam], scene.c0[cam], dk[cam])
     d_cam = torch.cat([x, torch.ones_like(x[:, :1])], dim=-1)
     dirs = F.normalize((R[image] @ d_cam[..., None])[..., 0], dim=-1)
-    return C[image], dirs
+    return C[image], dirs, torch.as_tensor(u.valid, device=dev)
 
 
-def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: list[Tensor],
+def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: Tensor,
                 conf: RenderConfig, gen: torch.Generator) -> RayBatch:
-    """``conf.rays`` random pixels from ``conf.images_per_batch`` random images."""
+    """``conf.rays`` random stored pixels from ``conf.images_per_batch`` random images."""
     dev = scene.rgb.device
     n_img = min(conf.images_per_batch, scene.num_images)
     images = torch.randperm(scene.num_images, generator=gen, device=dev)[:n_img]
     image = images.repeat_interleave(conf.rays // n_img)
-    sizes = torch.tensor([cam.width * cam.height for cam in scene.cameras], device=dev)[scene.cam_index[image]]
-    pix = (torch.rand(len(image), generator=gen, device=dev) * sizes).long()
-    origins, dirs = pixel_rays(scene, image, pix, R, C, f, c, dk)
-    return RayBatch(origins, dirs, scene.rgb[scene.pix_offset[image] + pix], image)
+    size = scene.pix_size[image]
+    pix = (torch.rand(len(image), generator=gen, device=dev) * (size[:, 0] * size[:, 1])).long()
+    col_row = torch.stack([pix % size[:, 0], torch.div(pix, size[:, 0], rounding_mode="floor")], -1)
+    uv = (col_row.float() + 0.5) * scene.pix_scale[image]  # full-resolution COLMAP coordinates
+    origins, dirs, valid = camera_rays(scene, image, uv, R, C, f, c, dk)
+    rgb = scene.rgb[scene.pix_offset[image] + pix].float() / 255.0
+    return RayBatch(origins, dirs, rgb, image, valid)
 
 
 def sample_depths(origins: Tensor, dirs: Tensor, conf: RenderConfig, gen: torch.Generator | None) -> Tensor:

@@ -54,8 +54,9 @@ def refined_camera(cam: pycolmap.Camera, focal: np.ndarray, pp: np.ndarray, dist
     f_idx = list(cam.focal_length_idxs())
     params[f_idx] = focal.mean() if len(f_idx) == 1 else focal
     params[list(cam.principal_point_idxs())] = pp
-    if len(dist_delta):
-        params[list(cam.extra_params_idxs())] += dist_delta
+    extra = list(cam.extra_params_idxs())
+    if len(dist_delta) and extra:
+        params[extra] += dist_delta[: len(extra)]
     out.params = params
     return out
 

@@ -10,7 +10,8 @@ import pycolmap
 import pytest
 import torch
 
-from colporf.colmap_io import private_database_copy, read_matches, read_model, unprojection
+from colporf.colmap_io import Unprojector, read_matches, read_model
+from colporf.workspace import build_workspace
 from colporf.geometry import undistorted_normalised
 from conftest import BUNDLED
 
@@ -34,15 +35,16 @@ def test_round_trip_keeps_cameras_ids_names_poses(tmp_path: Path, fmt: str):
 def test_pixel_centres_follow_colmap_convention():
     cam = pycolmap.Camera(model="PINHOLE", width=4, height=3, params=[100.0, 100.0, 2.0, 1.5])
     # the centre of pixel (col 1, row 1) is COLMAP image point (1.5, 1.5)
-    u = unprojection(cam, np.array([[1.5, 1.5]]), with_distortion=False)
-    assert np.allclose(u.x0, [[-0.005, 0.0]])
+    u = Unprojector([cam], 0)(np.zeros(1, int), np.array([[1.5, 1.5]]))
+    assert np.allclose(u.x0, [[-0.005, 0.0]]) and u.valid.all()
 
 
 def test_first_order_model_tracks_refined_distorted_camera():
     cam = pycolmap.Camera(model="OPENCV", width=320, height=240,
                           params=[300, 305, 165, 118, -0.1, 0.02, 0.001, -0.002])
     uv = np.random.default_rng(0).uniform([0, 0], [320, 240], size=(2000, 2))
-    table = unprojection(cam, uv, with_distortion=True)
+    table = Unprojector([cam], 4)(np.zeros(len(uv), int), uv)
+    assert table.valid.all()
     moved = pycolmap.Camera(cam.todict())
     params = np.array(cam.params)
     params[:5] += [1.5, -1.0, 2.0, -2.5, 0.002]
@@ -53,30 +55,40 @@ def test_first_order_model_tracks_refined_distorted_camera():
     approx = undistorted_normalised(t(table.x0), t(table.Gy), t(table.Gk), t(uv), t(params[:2]), t(params[2:4]),
                                     t(np.array(cam.params[:2])), t(np.array(cam.params[2:4])), dk).numpy()
     assert np.abs(approx - exact).max() * 300 < 0.05  # pixels
-    none = unprojection(cam, uv, with_distortion=False)
+    none = Unprojector([cam], 0)(np.zeros(len(uv), int), uv)
     assert np.abs(none.x0 - cam.cam_from_img(uv)).max() < 1e-12
 
 
-def test_matches_are_read_from_a_private_copy(tmp_path: Path):
+def test_matches_are_read_from_a_private_workspace(tmp_path: Path):
     src = tmp_path / "project"
     src.mkdir()
     shutil.copyfile(BUNDLED / "database.db", src / "database.db")  # a WAL-mode database, as COLMAP 4 writes
-    work = tmp_path / "work"
-    work.mkdir()
     rec = read_model(BUNDLED / "sparse" / "0")
-    pairs = read_matches(private_database_copy(src / "database.db", work), rec)
+    ws = build_workspace(rec, BUNDLED / "images", src / "database.db", tmp_path / "work")
+    m = read_matches(ws.database, sorted(ws.names))
     assert [p.name for p in src.iterdir()] == ["database.db"]  # no -wal/-shm appeared beside the original
-    assert len(pairs) > 50
-    p = pairs[0]
-    assert p.xy1.shape == p.xy2.shape and p.xy1.shape[1] == 2
+    assert len(m.pairs) > 50
+    (id1, id2), idx = m.pairs[0], m.index[0]
+    xy1, xy2 = m.keypoints[id1][idx[:, 0]], m.keypoints[id2][idx[:, 1]]
     # verified matches agree with the model's geometry: small Sampson error under the SfM poses
-    i1, i2 = rec.images[p.image_id1], rec.images[p.image_id2]
+    i1, i2 = rec.images[id1], rec.images[id2]
     rel = i2.cam_from_world() * i1.cam_from_world().inverse()
     E = pycolmap.essential_matrix_from_pose(rel)
     cam = rec.cameras[i1.camera_id]
-    x1, x2 = cam.cam_from_img(p.xy1), cam.cam_from_img(p.xy2)
+    x1, x2 = cam.cam_from_img(xy1), cam.cam_from_img(xy2)
     err = np.sqrt(np.array(pycolmap.compute_squared_sampson_error(x1, x2, E))) * cam.mean_focal_length()
     assert np.median(err) < 1.0
+
+
+def test_non_invertible_distortion_marks_pixels_invalid_instead_of_failing():
+    # the tank capture's camera 96: k2 = -3.09 folds the image over near its corners
+    cam = pycolmap.Camera(model="OPENCV", width=640, height=480,
+                          params=[648.9, 589.9, 320, 240, 0.43, -3.09, 0.073, 0.105])
+    uv = np.array([[320.0, 240.0], [1.0, 1.0], [639.0, 479.0], [330.0, 250.0]])
+    u = Unprojector([cam], 4)(np.zeros(len(uv), int), uv)
+    assert u.valid.tolist()[0] and u.valid.tolist()[3]
+    assert not u.valid.all()
+    assert np.isfinite(u.x0).all() and np.isfinite(u.Gy).all() and np.isfinite(u.Gk).all()
 
 
 def test_png_writing_survives_pycolmap():

@@ -1,4 +1,4 @@
-"""The feature stage: denser SIFT on a private copy, then a BA that frees the intrinsics."""
+"""The feature stage: denser SIFT on the private workspace, then a BA that frees the intrinsics."""
 
 from __future__ import annotations
 
@@ -7,9 +7,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colporf.colmap_io import private_database_copy, read_matches
+from colporf.cameras import group_cameras, set_freedom
+from colporf.colmap_io import read_matches
 from colporf.config import FeatureConfig
 from colporf.features import bundle_adjust, densify
+from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED, tree_hashes
 
@@ -19,9 +21,9 @@ TRUE_PP = np.array([161.5, 119.0])  # examples/make_scene.py; SfM left it at the
 def test_densify_keeps_images_and_cameras_and_adds_matches(tmp_path: Path):
     before = tree_hashes(BUNDLED)
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
-    db = private_database_copy(BUNDLED / "database.db", tmp_path)
-    dense = densify(db, BUNDLED / "images", rec, FeatureConfig(), tmp_path, tmp_path / "log")
-    src, dst = pycolmap.Database.open(str(db)), pycolmap.Database.open(str(dense))
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
+    dense = densify(ws, FeatureConfig(), tmp_path / "log", show_progress=False)
+    src, dst = pycolmap.Database.open(str(ws.database)), pycolmap.Database.open(str(dense))
     try:
         assert {(i.image_id, i.name, i.camera_id) for i in src.read_all_images()} == \
                {(i.image_id, i.name, i.camera_id) for i in dst.read_all_images()}
@@ -31,8 +33,9 @@ def test_densify_keeps_images_and_cameras_and_adds_matches(tmp_path: Path):
     finally:
         src.close()
         dst.close()
-    n_src = sum(len(p.xy1) for p in read_matches(db, rec))
-    n_dst = sum(len(p.xy1) for p in read_matches(dense, rec))
+    ids = sorted(ws.names)
+    n_src = sum(len(m) for m in read_matches(ws.database, ids).index)
+    n_dst = sum(len(m) for m in read_matches(dense, ids).index)
     print(f"verified inlier matches: {n_src} -> {n_dst}")
     assert n_dst > n_src
     assert tree_hashes(BUNDLED) == before
@@ -40,9 +43,13 @@ def test_densify_keeps_images_and_cameras_and_adds_matches(tmp_path: Path):
 
 def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_path: Path):
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
-    db = private_database_copy(BUNDLED / "database.db", tmp_path)
-    tri = triangulate(rec, db, BUNDLED / "images", tmp_path / "tri", tmp_path / "log")
-    out = bundle_adjust(tri, "focal-pp", 1, tmp_path / "log")
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
+    tri = triangulate(ws.rec, ws.database, ws.images, tmp_path / "tri", tmp_path / "log")
+    groups = group_cameras(tri, registered_ids(tri))
+    obs = {i: im.num_points3D for i, im in tri.images.items()}
+    set_freedom(groups, obs, "focal-pp", 3, 300, 3000)
+    assert [g.free for g in groups] == ["focal-pp"]
+    out = bundle_adjust(tri, groups, 1, tmp_path / "log")
     cam_in, cam_out = rec.cameras[1], out.cameras[1]
     err_in, err_out = (np.abs([c.principal_point_x - TRUE_PP[0], c.principal_point_y - TRUE_PP[1]]).max()
                        for c in (cam_in, cam_out))
@@ -54,5 +61,7 @@ def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_pat
     c_out = np.stack([out.images[i].projection_center() for i in ids])
     spread = np.linalg.norm(c_in - c_in.mean(0), axis=1).mean()
     assert np.linalg.norm(c_out - c_in, axis=1).max() < 0.01 * spread  # still the input's frame and scale
-    fixed = bundle_adjust(tri, "none", 1, tmp_path / "log")
+    groups = group_cameras(tri, registered_ids(tri))
+    set_freedom(groups, obs, "none", 3, 300, 3000)
+    fixed = bundle_adjust(tri, groups, 1, tmp_path / "log")
     assert fixed.cameras[1].params.tolist() == cam_in.params.tolist()

@@ -6,7 +6,9 @@ import torch
 from colporf.config import IntrinsicsConfig, PoseConfig
 from colporf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
 from colporf.geometry import so3_exp
-from colporf.scene import CameraTable, fit_normalisation
+from types import SimpleNamespace
+
+from colporf.scene import fit_normalisation
 
 
 def test_normalisation_inverse_is_identity_and_robust_to_outliers():
@@ -45,14 +47,17 @@ def test_pose_fields_start_at_the_initial_pose_and_stay_within_alpha():
         assert (C - C0).abs().max() <= 0.01 * raw[:, 3:].abs().max() + 1e-7
 
 
-def camera(shared: bool = True) -> CameraTable:
-    return CameraTable(camera_id=1, width=320, height=240, f0=torch.tensor([300.0, 300.0]),
-                       c0=torch.tensor([160.0, 120.0]), shared_focal=shared, n_dist=0, pixels=None)
+def cameras(shared: bool = True, free: tuple[str, ...] = ("all",), n: int = 1) -> SimpleNamespace:
+    """What IntrinsicsResidual reads of a scene: ``n`` 320x240 cameras in groups ``free``."""
+    return SimpleNamespace(group=torch.arange(n) % len(free), group_free=list(free),
+                           f0=torch.tensor([[300.0, 300.0]]).repeat(n, 1), c0=torch.tensor([[160.0, 120.0]]).repeat(n, 1),
+                           side=torch.full((n,), 240.0), shared_focal=torch.full((n,), shared),
+                           n_dist=torch.full((n,), 1), dist_dim=1)
 
 
 def test_intrinsics_residual_cannot_run_away():
     conf = IntrinsicsConfig()
-    model = IntrinsicsResidual([camera()], conf)
+    model = IntrinsicsResidual(cameras(), conf)
     opt = torch.optim.Adam(model.parameters(), lr=0.1)
     for _ in range(500):  # an adversary pushing the principal point and focal length to infinity
         f, c, _ = model()
@@ -62,10 +67,25 @@ def test_intrinsics_residual_cannot_run_away():
         opt.step()
     f, c, _ = model()
     assert float((c - model.c0).detach().abs().max()) <= conf.max_pp * 240 + 1e-4
-    assert float((f / model.f0).log().abs().max()) <= conf.max_focal + 1e-6
+    assert float((f / model.f0).log().abs().max().detach()) <= conf.max_focal + 1e-6
     assert torch.allclose(f[0, 0], f[0, 1])  # one focal length stays one
 
 
 def test_intrinsics_residual_starts_at_colmap_values():
-    f, c, dk = IntrinsicsResidual([camera(shared=False)], IntrinsicsConfig())()
+    f, c, dk = IntrinsicsResidual(cameras(shared=False), IntrinsicsConfig())()
     assert torch.equal(f[0], torch.tensor([300.0, 300.0])) and torch.equal(c[0], torch.tensor([160.0, 120.0]))
+    assert torch.equal(dk, torch.zeros(1, 1))
+
+
+def test_intrinsics_move_per_physical_camera_and_only_where_freed():
+    """Cameras 0 and 2 share group 0 (all free), camera 1 is group 1 (fixed): one residual per group."""
+    model = IntrinsicsResidual(cameras(free=("all", "none"), n=3), IntrinsicsConfig())
+    with torch.no_grad():
+        model.focal.fill_(1.0)
+        model.pp.fill_(1.0)
+        model.dist.fill_(1.0)
+    f, c, dk = model()
+    assert torch.equal(f[0], f[2]) and torch.equal(c[0], c[2]) and torch.equal(dk[0], dk[2])
+    assert float(f[0, 0]) > 300 and float(dk[0, 0]) > 0
+    assert torch.equal(f[1], torch.tensor([300.0, 300.0])) and torch.equal(c[1], torch.tensor([160.0, 120.0]))
+    assert float(dk[1, 0]) == 0

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor, nn
 
 from ..config import IntrinsicsConfig, PoseConfig
 from ..geometry import so3_exp, so3_log_np
+
+if TYPE_CHECKING:
+    from ..scene import Scene
 
 
 class InitialPoseResidual(nn.Module):
@@ -71,35 +76,47 @@ def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResi
 
 
 class IntrinsicsResidual(nn.Module):
-    """A bounded residual per COLMAP camera on focal length(s), principal point and distortion.
+    """A bounded residual per physical camera (``scene.group``) on focal length(s), principal
+    point and distortion, applied to each COLMAP camera of the group.
 
     f = f0 * exp(max_focal * tanh(a)), c = c0 + max_pp * min(W, H) * tanh(b),
-    dk = max_dist * tanh(k). The tanh bounds stop the run-away a free principal point shows on
+    dk = max_dist * tanh(k). Only what the group's ``free`` allows moves (the others are
+    masked to zero); the tanh bounds stop the run-away a free principal point shows on
     weakly constrained captures; ``prior`` is a quadratic pull on (a, b, k). Cameras with one
     focal length keep fx = fy.
     """
 
-    def __init__(self, cameras: list, conf: IntrinsicsConfig):
+    def __init__(self, scene: "Scene", conf: IntrinsicsConfig):
         super().__init__()
         self.conf = conf
-        n = len(cameras)
-        self.focal = nn.Parameter(torch.zeros(n, 2))
-        self.pp = nn.Parameter(torch.zeros(n, 2))
-        self.dist = nn.ParameterList(nn.Parameter(torch.zeros(cam.n_dist)) for cam in cameras)
-        self.register_buffer("shared", torch.tensor([cam.shared_focal for cam in cameras]))
-        self.register_buffer("f0", torch.stack([cam.f0 for cam in cameras]))
-        self.register_buffer("c0", torch.stack([cam.c0 for cam in cameras]))
-        self.register_buffer("side", torch.tensor([float(min(cam.width, cam.height)) for cam in cameras]))
+        n_groups, dim = len(scene.group_free), scene.dist_dim
+        self.focal = nn.Parameter(torch.zeros(n_groups, 2))
+        self.pp = nn.Parameter(torch.zeros(n_groups, 2))
+        self.dist = nn.Parameter(torch.zeros(n_groups, dim))
+        free_fp = torch.tensor([f != "none" for f in scene.group_free], dtype=torch.float32)
+        free_dist = torch.tensor([f == "all" for f in scene.group_free], dtype=torch.float32)
+        n_dist = torch.zeros(n_groups, dtype=torch.long)
+        for g, k in zip(scene.group.tolist(), scene.n_dist.tolist()):
+            n_dist[g] = max(int(n_dist[g]), k)
+        dist_mask = (torch.arange(dim)[None] < n_dist[:, None]).float() * free_dist[:, None]
+        self.register_buffer("group", scene.group.clone())
+        self.register_buffer("free_fp", free_fp)
+        self.register_buffer("dist_mask", dist_mask)
+        self.register_buffer("shared", scene.shared_focal.clone())
+        self.register_buffer("f0", scene.f0.clone())
+        self.register_buffer("c0", scene.c0.clone())
+        self.register_buffer("side", scene.side.clone())
         self.requires_grad_(conf.mode != "none")
 
-    def forward(self) -> tuple[Tensor, Tensor, list[Tensor]]:
-        """Refined (f [C x 2], c [C x 2], dk per camera [K_c])."""
-        a = torch.where(self.shared[:, None], self.focal.mean(1, keepdim=True).expand(-1, 2), self.focal)
+    def forward(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Refined (f [C x 2], c [C x 2], dk [C x D]) per COLMAP camera."""
+        g = self.group
+        a = self.focal[g] * self.free_fp[g, None]
+        a = torch.where(self.shared[:, None], a.mean(1, keepdim=True).expand(-1, 2), a)
         f = self.f0 * torch.exp(self.conf.max_focal * torch.tanh(a))
-        c = self.c0 + self.conf.max_pp * self.side[:, None] * torch.tanh(self.pp)
-        dk = [self.conf.max_dist * torch.tanh(k) for k in self.dist]
+        c = self.c0 + self.conf.max_pp * self.side[:, None] * torch.tanh(self.pp[g] * self.free_fp[g, None])
+        dk = self.conf.max_dist * torch.tanh(self.dist[g]) * self.dist_mask[g]
         return f, c, dk
 
     def prior(self) -> Tensor:
-        terms = [self.focal.square().sum(), self.pp.square().sum()] + [k.square().sum() for k in self.dist]
-        return self.conf.prior * sum(terms)
+        return self.conf.prior * (self.focal.square().sum() + self.pp.square().sum() + self.dist.square().sum())
