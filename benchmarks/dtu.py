@@ -25,6 +25,7 @@ import json
 import resource
 import shutil
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ import numpy as np
 import pycolmap
 
 from colporf import ColporfError
-from colporf.colmap_io import read_matches, read_model
+from colporf.colmap_io import read_model
 from colporf.evaluate import evaluate
 from colporf.writer import triangulate, updated_model
 from trajectory import refine_logged, time_to
@@ -176,11 +177,30 @@ def bundle_adjust(rec: pycolmap.Reconstruction, refine_intrinsics: bool) -> pyco
     return out
 
 
+def matches_by_name(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    """(name1, name2, xy1, xy2) of every verified pair, read from a copy of the database."""
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / "database.db"
+        shutil.copyfile(db_path, copy)
+        db = pycolmap.Database.open(str(copy))
+        try:
+            names = {im.image_id: im.name for im in db.read_all_images()}
+            out = []
+            for pair_id, geom in zip(*db.read_two_view_geometries()):
+                i, j = pycolmap.pair_id_to_image_pair(pair_id)
+                inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
+                if len(inl) >= 15:
+                    out.append((names[i], names[j], db.read_keypoints(i)[inl[:, 0], :2].astype(np.float64),
+                                db.read_keypoints(j)[inl[:, 1], :2].astype(np.float64)))
+        finally:
+            db.close()
+    return out
+
+
 def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, shifts: np.ndarray) -> dict:
     """Median Sampson distance (px) of the verified inliers under the GT calibration, for shifts (dx, dy)
     added to the npz principal point. COLMAP's convention predicts the minimum at (0.5, 0.5)."""
-    pairs = [(gt[gt_rec.images[m.image_id1].name], gt[gt_rec.images[m.image_id2].name], m.xy1, m.xy2)
-             for m in read_matches(db_path, gt_rec)]
+    pairs = [(gt[a], gt[b], x1, x2) for a, b, x1, x2 in matches_by_name(db_path) if a in gt and b in gt]
 
     def median(shift: np.ndarray) -> float:
         d = []

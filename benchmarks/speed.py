@@ -29,12 +29,11 @@ import click
 import pycolmap
 import torch
 
-from colporf.colmap_io import load_project, private_database_copy, read_model
+from colporf.colmap_io import read_model
 from colporf.config import RefineConfig, confs
 from colporf.evaluate import evaluate, perturb
 from colporf.model import PoRFModel
-from colporf.refine import pick_device
-from colporf.scene import build_scene
+from colporf.refine import load_scene, pick_device
 from trajectory import refine_logged, time_to
 
 SCENE = Path(__file__).resolve().parents[1] / "examples" / "scene"
@@ -102,8 +101,7 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str) ->
     work = Path(tempfile.mkdtemp(prefix="colporf-speed-"))
     try:
         rec = read_model(SCENE / "sparse" / "0")
-        project = load_project(rec, SCENE / "images", private_database_copy(SCENE / "database.db", work), False)
-        scene = build_scene(project).to(dev)
+        scene = load_scene(rec, SCENE / "images", SCENE / "database.db", work / "ws", RefineConfig()).to(dev)
         rows = [time_preset(name, scene, dev, iters, warmup) for name in ("default", "paper")]
         click.echo(f"device {dev} ({torch.cuda.get_device_name() if dev.type == 'cuda' else 'CPU'}), torch threads "
                    f"{torch.get_num_threads()}, bundled scene ({scene.num_images} images), {iters} timed iterations "

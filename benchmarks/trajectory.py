@@ -64,7 +64,7 @@ def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, dat
     wall = time.perf_counter() - t0
     report = json.loads((out / "report.json").read_text())
     for p in traj:  # reading, feature stage and scene tensors come before iteration 0
-        p["wall_s"] = report["timings_s"]["load_and_features"] + p["train_s"]
+        p["wall_s"] = report["timings_s"]["before_training"] + p["train_s"]
     return traj, report, wall
 
 

@@ -28,7 +28,12 @@ class CameraGroup:
     camera_ids: list[int]
     image_ids: list[int]
     camera: pycolmap.Camera  # the shared initial parameters (element-wise median), id of the first member
-    free: str = "none"  # none | focal | focal-pp | all: what the evidence supports (see ``set_freedom``)
+    free: str = "none"  # none | focal-pp | all: what the evidence supports (see ``set_freedom``)
+    initial: pycolmap.Camera | None = None  # ``camera`` as grouped, before any refinement
+
+    def __post_init__(self) -> None:
+        if self.initial is None:
+            self.initial = pycolmap.Camera(self.camera.todict())
 
 
 def group_cameras(rec: pycolmap.Reconstruction, image_ids: list[int]) -> list[CameraGroup]:

@@ -73,18 +73,19 @@ def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) 
     match.use_gpu, match.num_threads = False, conf.threads
     verify.ransac.random_seed = 0
     names = [ws.rec.images[i].name for i in registered_ids(ws.rec)]
-    try:
-        with native_stderr_to(log):
-            for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
-                          disable=not show_progress, dynamic_ncols=True):
+    try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
+        for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
+                      disable=not show_progress, dynamic_ncols=True):
+            with native_stderr_to(log):
                 pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
                                           extraction_options=extract, device=pycolmap.Device.cpu)
-            for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
-                          disable=not show_progress, dynamic_ncols=True):
-                pairing = pycolmap.ImportedPairingOptions()
-                pairing.match_list_path = str(ws.root / "pairs.txt")
-                (ws.root / "pairs.txt").write_text("".join(
-                    f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
+        for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
+                      disable=not show_progress, dynamic_ncols=True):
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(ws.root / "pairs.txt")
+            (ws.root / "pairs.txt").write_text("".join(
+                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
+            with native_stderr_to(log):
                 pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
                                            verification_options=verify, device=pycolmap.Device.cpu)
     except Exception as e:
@@ -118,25 +119,47 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
 
 
+MAX_FOCAL_CHANGE = 0.05  # a BA round may move a focal length by this fraction ...
+MAX_PP_CHANGE = 0.02  # ... and a principal point by this fraction of the image diagonal
+
+
+def implausible(before: pycolmap.Camera, after: pycolmap.Camera) -> str:
+    """Why a bundle adjustment's camera is not believable, or ''."""
+    df = after.mean_focal_length() / before.mean_focal_length() - 1
+    dpp = float(np.hypot(after.principal_point_x - before.principal_point_x,
+                         after.principal_point_y - before.principal_point_y))
+    if not np.all(np.isfinite(after.params)):
+        return "non-finite parameters"
+    if abs(df) > MAX_FOCAL_CHANGE:
+        return f"focal length {100 * df:+.1f} %"
+    if dpp > MAX_PP_CHANGE * np.hypot(before.width, before.height):
+        return f"principal point moved {dpp:.1f} px"
+    if invertible_fraction(after) < invertible_fraction(before) - 1e-9:
+        return "distortion no longer invertible over the image"
+    return ""
+
+
 def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
                   log: Path) -> pycolmap.Reconstruction:
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
     ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
-    and no points. Groups a round left non-invertible get their distortion back and stay fixed."""
-    grouped = regrouped(rec, groups)
-    grouped.update_point_3d_errors()
-    error_before = grouped.compute_mean_reprojection_error()
-    before = {g.camera_ids[0]: invertible_fraction(g.camera) for g in groups}
-    with native_stderr_to(log):
-        tiers = [t for t in ("all", "focal-pp") if any(g.free == t for g in groups)] or ["none"]
-        for tier in tiers:
-            _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free != tier}, threads)
-    for g in groups:
-        cam = grouped.cameras[g.camera_ids[0]]
-        if invertible_fraction(cam) < before[g.camera_ids[0]] - 1e-9:
-            logger.warning("bundle adjustment made camera %d's distortion non-invertible; its intrinsics are kept",
-                           g.camera_ids[0])
-            cam.params = g.camera.params
+    and no points. A group whose parameters run away (focal length, principal point beyond
+    ``MAX_*_CHANGE``, or a distortion that stops being invertible) is fixed and the BA redone."""
+    while True:
+        grouped = regrouped(rec, groups)
+        grouped.update_point_3d_errors()
+        error_before = grouped.compute_mean_reprojection_error()
+        with native_stderr_to(log):
+            tiers = [t for t in ("all", "focal-pp") if any(g.free == t for g in groups)] or ["none"]
+            for tier in tiers:
+                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free != tier}, threads)
+        bad = [(g, why) for g in groups if g.free != "none"
+               for why in [implausible(g.initial, grouped.cameras[g.camera_ids[0]])] if why]
+        if not bad:
+            break
+        for g, why in bad:
+            logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); its intrinsics stay fixed",
+                           g.camera_ids[0], len(g.image_ids), why)
             g.free = "none"
     out = apply_groups(rec, grouped, groups)
     ids = registered_ids(rec)
@@ -164,6 +187,8 @@ def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progr
     """
     rec, database = ws.rec, ws.database
     groups = group_cameras(rec, registered_ids(rec))
+    freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
+    set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own
     if conf.densify:
         database = densify(ws, conf, log, show_progress)
     if not (conf.densify or conf.bundle_adjust):
@@ -177,7 +202,7 @@ def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progr
         return FeatureResult(tri, database, groups, history)
     if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
-    set_freedom(groups, image_observations(tri), mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
+    set_freedom(groups, image_observations(tri), *freedom)
     shared = sum(len(g.camera_ids) > 1 for g in groups)
     logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),
                 shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))

@@ -23,13 +23,14 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
+from .cameras import group_cameras, image_observations, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
 from .evidence import Evidence, evidence
 from .features import prepare
 from .model import PoRFModel
 from .report import make_report, plot_report
-from .scene import build_scene
+from .scene import Scene, build_scene
 from .trainer import train
 from .workspace import build_workspace, to_user_names
 from .writer import align_centres, refined_camera, sim3_apply, to_world, triangulate, updated_model
@@ -63,6 +64,20 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict) -> bool:
                        " against %.3f px / %d before it", name, new.mean_reprojection_error_px, new.observations,
                        ref.mean_reprojection_error_px, ref.observations)
     return kept
+
+
+def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, work: Path,
+               conf: RefineConfig) -> Scene:
+    """The scene of a model as it stands (no feature stage), for benchmarks and tests."""
+    ws = build_workspace(rec, images_dir, database, work)
+    ids = sorted(ws.names, key=ws.names.get)
+    images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress=False)
+    f = conf.features
+    groups = group_cameras(ws.rec, ids)
+    set_freedom(groups, image_observations(ws.rec), conf.intrinsics.mode, f.min_images, f.min_obs_focal,
+                f.min_obs_distortion)
+    return build_scene(ws.rec, ids, [ws.names[i] for i in ids], images, read_matches(ws.database, ids), groups,
+                       conf.intrinsics.mode == "all")
 
 
 def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None = None,
@@ -103,9 +118,11 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
 
         t = time.perf_counter()
         matches = read_matches(feat.database, image_ids)
-        scene = build_scene(start, image_ids, images, matches, feat.groups, conf.intrinsics.mode == "all").to(device)
+        scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
+                            conf.intrinsics.mode == "all").to(device)
         del images
         model = PoRFModel(scene, conf).to(device)
+        timings["before_training"] = time.perf_counter() - t0
         result = train(model, conf, show_progress=show_progress)
         R_w, C_w = to_world(scene.norm, result.R, result.C)
         centres = np.stack([start.images[i].projection_center() for i in image_ids])

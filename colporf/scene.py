@@ -119,9 +119,10 @@ def _f32(a: np.ndarray) -> Tensor:
     return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
 
 
-def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], images: ImageStore, matches: Matches,
-                groups: list[CameraGroup], with_distortion: bool) -> Scene:
-    """Normalise the model and pack images, cameras and matches into tensors (float32)."""
+def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[str], images: ImageStore,
+                matches: Matches, groups: list[CameraGroup], with_distortion: bool) -> Scene:
+    """Normalise the model and pack images, cameras and matches into tensors (float32).
+    ``names`` are the user's image names (``rec`` may be a workspace model)."""
     poses = [rec.images[i].cam_from_world().inverse() for i in image_ids]
     R_c2w = np.stack([p.rotation.matrix() for p in poses])
     centres = np.stack([p.translation for p in poses])
@@ -173,7 +174,7 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], images: Imag
     logger.debug("scene: %d keypoints, %d matches in %d pairs", len(uv_all), counts_np.sum(), len(counts))
     return Scene(
         image_ids=list(image_ids),
-        names=[rec.images[i].name for i in image_ids],
+        names=list(names),
         norm=norm,
         R0=_f32(R_c2w),
         C0=_f32(norm.to_norm(centres)),

@@ -1,0 +1,99 @@
+#!/usr/bin/env python
+"""Real captures (issue 8): default `colporf refine` on the projects in ../shared/data/real.
+
+    python benchmarks/real.py                      # tank (as-built database) and mouse
+    python benchmarks/real.py --captures tank --set render.rays=256
+
+Each capture runs as its own process (`colporf refine`, defaults), timed, with its peak RSS read
+from the kernel (getrusage of the child). The table comes from each run's report.json: per stage
+(input, feature stage, joint stage) the database's own verified matches triangulated with that
+stage's cameras (mean reprojection error, observations) and whether the stage was kept, and the
+per-image change. No ground truth exists for these captures: these are the GT-free figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import click
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+CAPTURES = {  # name -> (model, images, database)
+    "tank": ("tank/sparse/0", "tank/images", "tank/database_asbuilt.db"),  # ids differ from the model's
+    "tank-matched": ("tank/sparse/0", "tank/images", "tank/database.db"),
+    "mouse": ("mouse/sparse/0", "mouse/images", "mouse/database.db"),  # COLMAP 3.8 schema
+}
+
+
+def timed(cmd: list[str]) -> tuple[int, float, float, str]:
+    """Exit code, wall seconds, peak RSS (GiB) of this one child (wait4), stderr."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        return proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 2**20, err.read()
+
+
+def run(name: str, out_root: Path, extra: list[str]) -> dict:
+    model, images, database = (REAL / p for p in CAPTURES[name])
+    out = out_root / name
+    cmd = [str(Path(sys.executable).with_name("colporf")), "refine", str(model), str(images), "-o", str(out),
+           "--database", str(database), "--overwrite", "-q", *extra]
+    code, wall, peak, stderr = timed(cmd)
+    row = {"capture": name, "exit": code, "wall_s": wall, "peak_rss_gib": peak, "stderr": stderr.strip()[-400:]}
+    if code == 0:
+        report = json.loads((out / "report.json").read_text())
+        row["stages"] = report["stages"]
+        row["timings"] = report["timings_s"]
+        row["warnings"] = report["warnings"]
+        rot = np.array([p["rotation_change_deg"] for p in report["per_image"]])
+        row["rotation_change_deg"] = {"mean": float(rot.mean()), "median": float(np.median(rot)), "max": float(rot.max())}
+        row["summary"] = report["summary"]
+    return row
+
+
+@click.command()
+@click.option("--captures", default="tank,mouse", show_default=True)
+@click.option("--out", "out_root", type=click.Path(path_type=Path), default=ROOT / "runs" / "real", show_default=True)
+@click.option("--set", "overrides", multiple=True)
+def main(captures: str, out_root: Path, overrides: tuple[str, ...]) -> None:
+    if not REAL.is_dir():
+        raise SystemExit(f"no real captures at {REAL}")
+    extra = [a for o in overrides for a in ("--set", o)]
+    rows = []
+    for name in captures.split(","):
+        print(f"== {name}", flush=True)
+        row = run(name, out_root, extra)
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "stages"}, indent=1), flush=True)
+    print("\n| capture | exit | wall | peak RSS | stage | reproj px | observations | kept | rot change mean / max deg |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if r["exit"] != 0:
+            print(f"| {r['capture']} | {r['exit']} | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | failed: "
+                  f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | |")
+            continue
+        rc = r["rotation_change_deg"]
+        for k, (stage, s) in enumerate(r["stages"].items()):
+            e = s["evidence"]
+            head = (f"| {r['capture']} | 0 | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB" if k == 0
+                    else "| | | |")
+            tail = f"{rc['mean']:.3f} / {rc['max']:.3f}" if k == 0 else ""
+            print(f"{head} | {stage} | {e['mean_reprojection_error_px']:.4f} | {e['observations']} | "
+                  f"{'yes' if s['kept'] else 'no'} | {tail} |")
+    (out_root / "real.json").write_text(json.dumps(rows, indent=1))
+    os.sync()
+
+
+if __name__ == "__main__":
+    main()

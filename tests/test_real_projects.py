@@ -1,0 +1,94 @@
+"""Projects as users bring them (issue 8): distorted per-image cameras, portrait and landscape
+cameras, names with sub-folders and spaces, databases laid out differently from the model, and
+memory that does not grow per pixel beyond the stored colour."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from colporf.config import RefineConfig
+from colporf.evaluate import evaluate
+from colporf.refine import load_scene
+from conftest import BUNDLED, run_cli, tree_hashes
+from variants import DISTORTION, distorted, layouts, upscaled
+
+ITERS = "60"  # the feature stage does most of the work; a short joint stage keeps the suite quick
+
+
+def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict, dict]:
+    before = tree_hashes(project)
+    out = tmp_path / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", ITERS,
+                     "--device", "cpu", "-q")
+    assert result.exit_code == 0, result.output + result.stderr
+    assert tree_hashes(project) == before  # inputs untouched
+    rec_in, rec_out = pycolmap.Reconstruction(str(project / "sparse" / "0")), pycolmap.Reconstruction(str(out))
+    gt = pycolmap.Reconstruction(str(project / "gt"))
+    # same images (ids, names), cameras (ids, models, sizes), rigs and frames
+    assert {i: (im.name, im.camera_id, im.frame_id) for i, im in rec_in.images.items()} == \
+           {i: (im.name, im.camera_id, im.frame_id) for i, im in rec_out.images.items()}
+    assert {i: (c.model_name, c.width, c.height) for i, c in rec_in.cameras.items()} == \
+           {i: (c.model_name, c.width, c.height) for i, c in rec_out.cameras.items()}
+    assert sorted(rec_in.rigs) == sorted(rec_out.rigs) and sorted(rec_in.frames) == sorted(rec_out.frames)
+    assert rec_out.num_points3D() > 1000
+    errors = {"in": evaluate(rec_in, gt)["rotation_deg"]["mean"], "out": evaluate(rec_out, gt)["rotation_deg"]["mean"]}
+    report = json.loads((out / "report.json").read_text())
+    print(f"rotation error {errors['in']:.3f} -> {errors['out']:.3f} deg; stages "
+          + ", ".join(f"{k}: {v['evidence']['mean_reprojection_error_px']:.3f} px / {v['evidence']['observations']}"
+                      f"{'' if v['kept'] else ' (not kept)'}" for k, v in report["stages"].items()))
+    return rec_out, report, errors
+
+
+def never_worse(report: dict) -> None:
+    """The issue's rule, on the database's own matches: output error <= input's, observations >=."""
+    kept = [s["evidence"] for s in report["stages"].values() if s["kept"]]
+    first, last = kept[0], kept[-1]
+    assert last["mean_reprojection_error_px"] <= first["mean_reprojection_error_px"]
+    assert last["observations"] >= first["observations"]
+
+
+def test_distorted_opencv_camera_per_image(tmp_path: Path):
+    project = distorted(tmp_path / "project")
+    rec, report, err = refine(project, tmp_path)
+    assert err["out"] < 0.2 * err["in"]
+    never_worse(report)
+    assert report["summary"]["num_camera_groups"] == 1  # 24 COLMAP cameras, one physical camera
+    k = np.array([c.params[4:] for c in rec.cameras.values()])
+    assert np.abs(k - DISTORTION).max(0)[0] < 0.02  # k1 recovered (it starts at the truth, must stay)
+    assert report["warnings"] == []
+
+
+def test_portrait_landscape_subfolders_spaces_and_a_foreign_database(tmp_path: Path):
+    project = layouts(tmp_path / "project")
+    rec, report, err = refine(project, tmp_path)
+    assert err["out"] < 0.2 * err["in"]
+    never_worse(report)
+    assert report["summary"]["num_camera_groups"] == 2  # portrait and landscape
+    assert any(" " in im.name and "/" in im.name for im in rec.images.values())
+
+
+def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):
+    """Memory per input pixel after the scene is built: the uint8 colour, nothing per pixel else
+    (no unprojection tables), whatever the resolution; above the cap, images are stored capped."""
+    factor, conf = 4, RefineConfig()
+    conf.render.max_image_size = 0  # full resolution: the worst case
+    small = load_scene(pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0")), BUNDLED / "images",
+                       BUNDLED / "database.db", tmp_path / "ws1", conf)
+    big_project = upscaled(tmp_path / "big", factor)
+    big = load_scene(pycolmap.Reconstruction(str(big_project / "sparse" / "0")), big_project / "images",
+                     big_project / "database.db", tmp_path / "ws2", conf)
+    px_small, px_big = len(small.rgb), len(big.rgb)
+    assert px_big == factor**2 * px_small
+    per_pixel = (big.nbytes() - small.nbytes()) / (px_big - px_small)
+    print(f"scene bytes: {small.nbytes() / 2**20:.1f} MiB at {px_small} px, {big.nbytes() / 2**20:.1f} MiB at"
+          f" {px_big} px: {per_pixel:.3f} B per added pixel")
+    assert per_pixel <= 3.01
+    conf.render.max_image_size = 640  # the cap: stored at 640x480, rays still through the full cameras
+    capped = load_scene(pycolmap.Reconstruction(str(big_project / "sparse" / "0")), big_project / "images",
+                        big_project / "database.db", tmp_path / "ws3", conf)
+    assert len(capped.rgb) == 4 * px_small
+    assert float(capped.pix_scale.max()) == float(capped.pix_scale.min()) == factor / 2

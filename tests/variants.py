@@ -1,0 +1,181 @@
+"""Projects a real user brings, derived exactly from the bundled scene (no SfM, a few seconds each).
+
+- ``distorted``: every image warped through one strongly distorted OPENCV camera, one COLMAP
+  camera per image (COLMAP's default), focal lengths scattered by SfM-like noise;
+- ``layouts``: half the images turned to portrait (a camera per image, both orientations),
+  names in sub-folders with spaces and non-ASCII characters, and a database whose image,
+  camera, rig and frame ids, camera models and parameters all differ from the model's.
+
+Both keep the bundled database's keypoints (moved exactly like the pixels) and verified
+matches, and a ground truth (``gt/``) transformed the same way. Poses are perturbed like the
+end-to-end test's (1 deg / 1 %).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from colporf.evaluate import perturb
+from conftest import BUNDLED, PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED
+
+TRUE = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0])
+DISTORTION = [-0.25, 0.08, 0.001, -0.0015]  # k1 k2 p1 p2: ~20 px at the corners of a 320x240 image
+ROT90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera axes of a clockwise turn
+
+
+def read_bundled_db() -> tuple[dict[str, np.ndarray], list[tuple[str, str, pycolmap.TwoViewGeometry]]]:
+    """Keypoints by image name and verified geometries by name pair, from a copy of the database."""
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copyfile(BUNDLED / "database.db", Path(tmp) / "db")
+        db = pycolmap.Database.open(str(Path(tmp) / "db"))
+        try:
+            names = {im.image_id: im.name for im in db.read_all_images()}
+            kps = {names[i]: db.read_keypoints(i) for i in names}
+            pairs = [(names[a], names[b], g) for p, g in zip(*db.read_two_view_geometries())
+                     for a, b in [pycolmap.pair_id_to_image_pair(p)]]
+        finally:
+            db.close()
+    return kps, pairs
+
+
+def write_db(path: Path, cameras: dict[str, pycolmap.Camera], ids: dict[str, int], kps: dict[str, np.ndarray],
+             pairs: list[tuple[str, str, pycolmap.TwoViewGeometry]], rig_offset: int = 0) -> None:
+    """A COLMAP 4 database: per name the given camera (its own id), image id, a rig and a frame."""
+    db = pycolmap.Database.open(str(path))
+    try:
+        for k, (name, image_id) in enumerate(sorted(ids.items(), key=lambda x: x[1])):
+            cam = cameras[name]
+            if not db.exists_camera(cam.camera_id):
+                db.write_camera(cam, use_camera_id=True)
+                rig = pycolmap.Rig()
+                rig.rig_id = cam.camera_id + rig_offset
+                rig.add_ref_sensor(cam.sensor_id)
+                db.write_rig(rig, use_rig_id=True)
+            image = pycolmap.Image(name=name, camera_id=cam.camera_id, image_id=image_id)
+            db.write_image(image, use_image_id=True)
+            frame = pycolmap.Frame()
+            frame.rig_id, frame.frame_id = cam.camera_id + rig_offset, image_id + 3 * rig_offset
+            frame.add_data_id(image.data_id)
+            db.write_frame(frame, use_frame_id=True)
+            db.write_keypoints(image_id, kps[name].astype(np.float32))
+        for a, b, g in pairs:
+            db.write_two_view_geometry(ids[a], ids[b], g)
+    finally:
+        db.close()
+
+
+def finish(root: Path, gt: pycolmap.Reconstruction) -> Path:
+    """Write gt/ and the perturbed model sparse/0 (the points are the ground truth's, none)."""
+    (root / "gt").mkdir(parents=True)
+    gt.write_binary(str(root / "gt"))
+    (root / "sparse" / "0").mkdir(parents=True)
+    perturb(gt, PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED).write_binary(str(root / "sparse" / "0"))
+    return root
+
+
+def distorted(root: Path, seed: int = 0) -> Path:
+    """One strongly distorted OPENCV camera per image; images warped exactly through it."""
+    rng = np.random.default_rng(seed)
+    src = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    kps, pairs = read_bundled_db()
+    cam = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0, *DISTORTION])
+    # pixel of the distorted image -> pixel of the (pinhole) bundled image
+    uu, vv = np.meshgrid(np.arange(320) + 0.5, np.arange(240) + 0.5)
+    x = cam.cam_from_img(np.stack([uu.ravel(), vv.ravel()], 1))
+    src_px = TRUE.img_from_cam(np.c_[x, np.ones(len(x))]) - 0.5  # cv2 pixel-centre convention
+    map_x, map_y = (src_px[:, k].reshape(240, 320).astype(np.float32) for k in (0, 1))
+    (root / "images").mkdir(parents=True)
+    gt, cameras, ids = pycolmap.Reconstruction(), {}, {}
+    for image in sorted(src.images.values(), key=lambda im: im.name):
+        img = cv2.imread(str(BUNDLED / "images" / image.name))
+        cv2.imwrite(str(root / "images" / image.name), cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR,
+                                                               borderMode=cv2.BORDER_REFLECT))
+        c = pycolmap.Camera(cam.todict())
+        c.camera_id = image.image_id
+        gt.add_camera_with_trivial_rig(c)
+        gt.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=c.camera_id, image_id=image.image_id),
+                                        image.cam_from_world())
+        noisy = pycolmap.Camera(c.todict())  # the database's cameras: what SfM started from
+        noisy.params = np.r_[300.0 * (1 + rng.uniform(-0.01, 0.01)) * np.ones(2), 160.0, 120.0, np.zeros(4)]
+        cameras[image.name], ids[image.name] = noisy, image.image_id
+        kp = kps[image.name].copy()  # bundled keypoints -> the same scene point in the distorted image
+        kp[:, :2] = cam.img_from_cam(np.c_[TRUE.cam_from_img(kp[:, :2].astype(np.float64)), np.ones(len(kp))])
+        kps[image.name] = kp
+    write_db(root / "database.db", cameras, ids, kps, pairs)
+    model = finish(root, gt)
+    rec = pycolmap.Reconstruction(str(model / "sparse" / "0"))  # SfM-like per-image focal noise in the model too
+    for cam_id, c in rec.cameras.items():
+        p = np.array(c.params)
+        p[:2] *= 1 + rng.uniform(-0.01, 0.01)
+        c.params = p
+    rec.write_binary(str(model / "sparse" / "0"))
+    return model
+
+
+def layouts(root: Path) -> Path:
+    """Portrait and landscape cameras (one per image), names with sub-folders, spaces and non-ASCII
+    characters, and a database laid out differently from the model."""
+    src = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    kps, pairs = read_bundled_db()
+    images = sorted(src.images.values(), key=lambda im: im.name)
+    rename = {im.name: f"{'portrait' if k % 2 else 'landscape'}/view {k:02d} é.png" for k, im in enumerate(images)}
+    gt, cameras, ids = pycolmap.Reconstruction(), {}, {}
+    for k, image in enumerate(images):
+        name, portrait = rename[image.name], k % 2 == 1
+        img = cv2.imread(str(BUNDLED / "images" / image.name))
+        pose, kp = image.cam_from_world(), kps[image.name].copy()
+        fx, fy, cx, cy = TRUE.params
+        if portrait:  # turned clockwise: u' = H - v, v' = u; camera axes x' = -y, y' = x
+            img = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE)
+            kp[:, 0], kp[:, 1] = 240 - kps[image.name][:, 1], kps[image.name][:, 0]
+            turn = pycolmap.Rigid3d(pycolmap.Rotation3d(ROT90), np.zeros(3))
+            pose = turn * pose
+            cam = pycolmap.Camera(model="PINHOLE", width=240, height=320, params=[fy, fx, 240 - cy, cx])
+        else:
+            cam = pycolmap.Camera(TRUE.todict())
+        (root / "images" / name).parent.mkdir(parents=True, exist_ok=True)
+        ok, buf = cv2.imencode(".png", img)
+        (root / "images" / name).write_bytes(buf.tobytes())
+        cam.camera_id = image.image_id
+        gt.add_camera_with_trivial_rig(cam)
+        gt.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=cam.camera_id, image_id=image.image_id), pose)
+        # the database: other ids (reversed, offset), SIMPLE_RADIAL cameras at the image centre
+        db_cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=cam.width, height=cam.height,
+                                 params=[280.0, cam.width / 2, cam.height / 2, 0.0])
+        db_cam.camera_id = 100 + len(images) - k
+        cameras[name], ids[name], kps[name] = db_cam, 500 + len(images) - k, kp
+    renamed = [(rename[a], rename[b], g) for a, b, g in pairs]
+    write_db(root / "database.db", cameras, ids, kps, renamed, rig_offset=40)
+    return finish(root, gt)
+
+
+def upscaled(root: Path, factor: int) -> Path:
+    """The bundled project at ``factor`` times the resolution (cameras and keypoints scaled)."""
+    src = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    kps, pairs = read_bundled_db()
+    (root / "images").mkdir(parents=True)
+    rec = pycolmap.Reconstruction(src)
+    for cam in rec.cameras.values():
+        p = np.array(cam.params)
+        p[:3] *= factor  # SIMPLE_RADIAL f, cx, cy
+        cam.width, cam.height, cam.params = cam.width * factor, cam.height * factor, p
+    cameras, ids = {}, {}
+    for image in src.images.values():
+        img = cv2.imread(str(BUNDLED / "images" / image.name))
+        cv2.imwrite(str(root / "images" / image.name), cv2.resize(img, None, fx=factor, fy=factor,
+                                                                  interpolation=cv2.INTER_CUBIC))
+        kp = kps[image.name].copy()
+        kp[:, :2] *= factor
+        kps[image.name], cameras[image.name], ids[image.name] = kp, rec.cameras[image.camera_id], image.image_id
+    for point_id in list(rec.point3D_ids()):
+        rec.delete_point3D(point_id)
+    write_db(root / "database.db", cameras, ids, kps, pairs)
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec.write_binary(str(root / "sparse" / "0"))
+    return root
