@@ -36,9 +36,9 @@ class CameraGroup:
             self.initial = pycolmap.Camera(self.camera.todict())
 
 
-def group_cameras(rec: pycolmap.Reconstruction, image_ids: list[int]) -> list[CameraGroup]:
+def group_cameras(rec: pycolmap.Reconstruction, image_ids: list[int], share: bool = True) -> list[CameraGroup]:
     """Cameras of the same model and size whose focal length and principal point agree with
-    their group's median, grouped; every other camera is a group of its own."""
+    their group's median, grouped (if ``share``); every other camera is a group of its own."""
     images_of: dict[int, list[int]] = {}
     for i in image_ids:
         images_of.setdefault(rec.images[i].camera_id, []).append(i)
@@ -54,6 +54,8 @@ def group_cameras(rec: pycolmap.Reconstruction, image_ids: list[int]) -> list[Ca
         diag = float(np.hypot(cams[0].width, cams[0].height))
         agree = (np.abs(focal / np.median(focal) - 1) <= FOCAL_AGREE) & (
             np.linalg.norm(pp - np.median(pp, axis=0), axis=1) <= PP_AGREE * diag)
+        if not share:
+            agree[:] = False
         if agree.sum() >= 2:
             shared = [c for c, a in zip(members, agree) if a]
             cam = pycolmap.Camera(rec.cameras[shared[0]].todict())

@@ -176,21 +176,21 @@ def observations(rec: pycolmap.Reconstruction) -> int:
     return sum(p.track.length() for p in rec.points3D.values())
 
 
-def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progress: bool) -> FeatureResult:
-    """The start of the joint optimisation and the database its epipolar term reads.
+def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
+           share: bool = True) -> FeatureResult:
+    """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
     alternate while the tracks keep growing: from poses a degree or more off the first
     triangulation keeps few, mostly two-view tracks (DTU scan65 from its 1.8 deg linear-init
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
-    with better poses recovers more (30k, then 45k observations: 0.39 deg).
+    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``share`` refines
+    agreeing cameras as one physical camera; without it every COLMAP camera stands alone.
     """
-    rec, database = ws.rec, ws.database
-    groups = group_cameras(rec, registered_ids(rec))
+    rec = ws.rec
+    groups = group_cameras(rec, registered_ids(rec), share)
     freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
     set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own
-    if conf.densify:
-        database = densify(ws, conf, log, show_progress)
     if not (conf.densify or conf.bundle_adjust):
         return FeatureResult(rec, database, groups)
     t0 = time.perf_counter()
@@ -203,9 +203,9 @@ def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progr
     if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
     set_freedom(groups, image_observations(tri), *freedom)
-    shared = sum(len(g.camera_ids) > 1 for g in groups)
+    n_shared = sum(len(g.camera_ids) > 1 for g in groups)
     logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),
-                shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))
+                n_shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))
     rounds = tqdm(range(conf.max_rounds), desc="bundle adjustment rounds", disable=not show_progress,
                   dynamic_ncols=True)
     for round_ in rounds:
@@ -214,7 +214,7 @@ def prepare(ws: Workspace, mode: str, conf: FeatureConfig, log: Path, show_progr
         seen, grown = observations(tri), observations(retri)
         history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})
         logger.info("round %d: re-triangulation %d -> %d track observations", round_ + 1, seen, grown)
-        if grown < seen:  # the round lost tracks: keep the previous one
+        if grown < 0.99 * seen:  # the round lost tracks: keep the previous one
             break
         tri = retri
         if grown < 1.02 * seen:

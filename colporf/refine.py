@@ -27,7 +27,7 @@ from .cameras import group_cameras, image_observations, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
 from .evidence import Evidence, evidence
-from .features import prepare
+from .features import adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
 from .scene import Scene, build_scene
@@ -106,12 +106,19 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
                     ev_in.mean_reprojection_error_px, ev_in.observations)
 
         t = time.perf_counter()
-        feat = prepare(ws, conf.intrinsics.mode, conf.features, log, show_progress)
+        dense = densify(ws, conf.features, log, show_progress) if conf.features.densify else ws.database
+        feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress)
         start, ev_start = feat.rec, ev_in
         if conf.features.bundle_adjust:
-            ev_feat = evidence(start, ws, log)
-            if gate("feature_stage", ev_feat, ev_in, stages):
-                ev_start = ev_feat
+            ev = evidence(feat.rec, ws, log)
+            kept = gate("feature_stage", ev, ev_in, stages)
+            if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
+                logger.info("feature stage again with every COLMAP camera on its own")
+                feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress, share=False)
+                ev = evidence(feat.rec, ws, log)
+                kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
+            if kept:
+                start, ev_start = feat.rec, ev
             else:
                 start = ws.rec
         timings["feature_stage"] = time.perf_counter() - t

@@ -60,6 +60,52 @@ def wrong_image_size(p: Path) -> None:
     cv2.imwrite(str(p / "images" / "003.png"), cv2.resize(img, (160, 120)))
 
 
+def truncated_image(p: Path) -> None:
+    f = p / "images" / "007.png"
+    f.write_bytes(f.read_bytes()[:2000])  # the header (size) survives, the pixels do not
+
+
+def image_is_a_folder(p: Path) -> None:
+    (p / "images" / "004.png").unlink()
+    (p / "images" / "004.png").mkdir()
+
+
+def _edit_database(p: Path, sql: str) -> None:
+    with sqlite3.connect(p / "database.db") as con:
+        con.execute(sql)
+
+
+def database_of_other_images(p: Path) -> None:
+    _edit_database(p, "UPDATE images SET name = 'other_' || name")
+
+
+def database_at_other_size(p: Path) -> None:
+    _edit_database(p, "UPDATE cameras SET width = 640, height = 480")
+
+
+def keypoints_outside_the_image(p: Path) -> None:
+    db = pycolmap.Database.open(str(p / "database.db"))
+    kp = db.read_keypoints(3)
+    kp[:, 0] += 400
+    db.update_keypoints(3, kp)
+    db.close()
+
+
+def matches_beyond_the_keypoints(p: Path) -> None:
+    db = pycolmap.Database.open(str(p / "database.db"))
+    kp = db.read_keypoints(3)
+    db.update_keypoints(3, kp[:10])  # the matches still index the old keypoints
+    db.close()
+
+
+def duplicate_image_names(p: Path) -> None:
+    rec = pycolmap.Reconstruction(str(p / "sparse" / "0"))
+    rec.images[2].name = rec.images[1].name
+    rec.write_text(str(p / "sparse" / "0"))
+    for f in ("cameras", "images", "points3D", "rigs", "frames"):
+        (p / "sparse" / "0" / f"{f}.bin").unlink(missing_ok=True)
+
+
 def unsupported_camera(p: Path) -> None:
     rec = pycolmap.Reconstruction(str(p / "sparse" / "0"))
     cam = rec.cameras[1]
@@ -80,6 +126,13 @@ CASES: list[tuple[str, Callable, str]] = [
     ("missing image", missing_image, "005.png"),
     ("wrong image size", wrong_image_size, "is 160x120 but its camera"),
     ("unsupported camera", unsupported_camera, "not a perspective camera"),
+    ("truncated image", truncated_image, "cannot decode image"),
+    ("image is a folder", image_is_a_folder, "004.png"),
+    ("database of other images", database_of_other_images, "none of the model's 24 registered images"),
+    ("database at another size", database_at_other_size, "the database was made from other"),
+    ("keypoints outside the image", keypoints_outside_the_image, "outside its 320x240 frame"),
+    ("matches beyond the keypoints", matches_beyond_the_keypoints, "index keypoints that do not exist"),
+    ("duplicate image names", duplicate_image_names, "two images named"),
 ]
 
 
@@ -93,8 +146,18 @@ def assert_clean_failure(result, out: Path, needle: str) -> None:
     assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]  # no staging left
 
 
+@pytest.fixture
+def no_sift(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Validation must answer before any SIFT work: extraction or matching here is a failure."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("SIFT work started before the input was checked")
+
+    monkeypatch.setattr(pycolmap, "extract_features", refuse)
+    monkeypatch.setattr(pycolmap, "match_image_pairs", refuse)
+
+
 @pytest.mark.parametrize("name,breaker,needle", CASES, ids=[c[0] for c in CASES])
-def test_bad_input(tmp_path: Path, name: str, breaker: Callable, needle: str):
+def test_bad_input(tmp_path: Path, name: str, breaker: Callable, needle: str, no_sift: None):
     project = copy_project(tmp_path / "project")
     model = breaker(project) or [str(project / "sparse" / "0")]
     out = tmp_path / "out"
