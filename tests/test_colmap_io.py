@@ -97,3 +97,32 @@ def test_png_writing_survives_pycolmap():
             "assert len(zlib.compress(b'x' * 100000)) < 1000; "
             "cv2.imencode('.png', np.zeros((64, 64, 3), np.uint8))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("model,params", [
+    ("RADIAL", [300, 165, 118, -0.12, 0.03]),
+    ("OPENCV", [300, 305, 165, 118, -0.1, 0.02, 0.001, -0.002]),
+    ("FULL_OPENCV", [300, 305, 165, 118, -0.1, 0.02, 0.001, -0.002, 0.001, 0.0, 0.0, 0.0]),
+    ("OPENCV_FISHEYE", [300, 305, 165, 118, 0.05, -0.01, 0.002, 0.0]),
+])
+def test_every_distorted_model_unprojects_and_follows_refinement(model: str, params: list[float]):
+    cam = pycolmap.Camera(model=model, width=320, height=240, params=params)
+    uv = np.random.default_rng(1).uniform([0, 0], [320, 240], size=(1000, 2))
+    k = len(cam.extra_params_idxs())
+    table = Unprojector([cam], k)(np.zeros(len(uv), int), uv)
+    assert table.valid.all()
+    assert np.abs(table.x0 - cam.cam_from_img(uv)).max() < 1e-12
+    moved = pycolmap.Camera(cam.todict())
+    p = np.array(cam.params)
+    f_idx, c_idx, e_idx = (list(i) for i in (cam.focal_length_idxs(), cam.principal_point_idxs(),
+                                             cam.extra_params_idxs()))
+    p[f_idx] *= 1.005
+    p[c_idx] += [1.0, -0.8]
+    p[e_idx[0]] += 0.002
+    moved.params = p
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
+    f0, f1 = (np.array([c.focal_length_x, c.focal_length_y]) for c in (cam, moved))
+    c0, c1 = (np.array([c.principal_point_x, c.principal_point_y]) for c in (cam, moved))
+    approx = undistorted_normalised(t(table.x0), t(table.Gy), t(table.Gk), t(uv), t(f1), t(c1), t(f0), t(c0),
+                                    t(p[e_idx] - np.array(cam.params)[e_idx])).numpy()
+    assert np.abs(approx - moved.cam_from_img(uv)).max() * 300 < 0.05  # pixels

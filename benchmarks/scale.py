@@ -1,0 +1,226 @@
+#!/usr/bin/env python
+"""Scale (issue 8): peak memory and time of `colporf refine` against image count, resolution and
+camera layout, on synthetic captures rendered by examples/make_scene.py's ray tracer.
+
+    python benchmarks/scale.py                                   # the whole table (long)
+    python benchmarks/scale.py --sizes 1920x1080 --counts 50 --layouts single
+    python benchmarks/scale.py --feature-stage --counts 50,100,200  # feature-stage time vs verified pairs
+
+Captures: N views on two rings around the bundled scene's objects, rendered at 480 px wide and
+upsampled (bicubic) to the target size, written as JPEG; one PINHOLE camera, or one identical
+camera per image (COLMAP's default layout). The database holds exact synthetic matches: surface
+points seen by a view and visible (ray-traced) from its 5 ring neighbours on each side, so the
+verified pairs grow linearly with N, as a video or walk-around capture's do. The model is the
+exact poses perturbed by 1 deg / 1 %.
+
+Rows (each `colporf refine` is its own process; peak RSS of that process from wait4):
+- default: `--no-feature-stage --iters 30` (loading, scene, joint stage, evidence, triangulation,
+  writing): peak RSS against the target 4 GiB + 10 MB per image, and ms per joint iteration;
+- `--feature-stage`: `--iters 1` with the feature stage: its seconds against the verified pairs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import multiprocessing
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
+ms = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(ms)
+
+import colporf  # noqa: E402,F401  (system zlib before pycolmap)
+import pycolmap  # noqa: E402
+
+from colporf.evaluate import perturb  # noqa: E402
+
+RENDER_W = 480  # rendering width; images are upsampled from it
+NEIGHBOURS = 5  # ring neighbours on each side that share matches
+POINTS_PER_VIEW = 1500
+
+
+def ring_poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """n views on two rings (20 and 35 deg elevation), interleaved: (R_cw, C)."""
+    poses = []
+    for i in range(n):
+        az = 2 * np.pi * i / n
+        el = np.radians(20.0 if i % 2 == 0 else 35.0)
+        C = 3.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        poses.append((ms.look_at(C, np.array([0.0, 0.0, 0.2]), 0.0), C))
+    return poses
+
+
+def set_camera(w: int, h: int) -> np.ndarray:
+    """Point make_scene's renderer at a w x h camera (focal 0.8 w); returns K."""
+    K = np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1.0]])
+    ms.W, ms.H, ms.S, ms.K = w, h, 1, K
+    return K
+
+
+def render_views(poses: list, w: int, h: int) -> list[np.ndarray]:
+    set_camera(w, h)
+    rng = np.random.default_rng(0)
+    tex, bgtex = ms.SolidTexture(rng, kmin=ms.OBJ_K[0], kmax=ms.OBJ_K[1]), ms.SolidTexture(rng)
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        return pool.starmap(ms.render, [(R, C, tex, bgtex) for R, C in poses])
+
+
+def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0):
+    """Keypoints per view and matches per neighbour pair, from ray-traced surface points."""
+    rng = np.random.default_rng(seed)
+    n = len(poses)
+    keypoints: list[list[np.ndarray]] = [[] for _ in range(n)]
+    point_ids: list[list[np.ndarray]] = [[] for _ in range(n)]
+    next_id = 0
+    for i, (R, C) in enumerate(poses):
+        pix = np.c_[rng.uniform(0, w, POINTS_PER_VIEW), rng.uniform(0, h, POINTS_PER_VIEW), np.ones(POINTS_PER_VIEW)]
+        d = (pix @ np.linalg.inv(K).T) @ R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        t, _, idx = ms.trace(np.broadcast_to(C, d.shape), d)
+        hit = idx >= 0
+        X = C + t[hit, None] * d[hit]
+        ids = np.arange(next_id, next_id + len(X))
+        next_id += len(X)
+        for j in range(i - NEIGHBOURS, i + NEIGHBOURS + 1):
+            Rj, Cj = poses[j % n]
+            x = (X - Cj) @ Rj.T
+            uv = x[:, :2] / x[:, 2:] @ K[:2, :2].T + K[:2, 2]
+            inside = (x[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            dj = X - Cj
+            dist = np.linalg.norm(dj, axis=1)
+            tj, _, _ = ms.trace(np.broadcast_to(Cj, dj.shape), dj / dist[:, None])
+            seen = inside & (np.abs(tj - dist) < 1e-3)
+            keypoints[j % n].append(uv[seen] + rng.normal(0, 0.3, (seen.sum(), 2)))
+            point_ids[j % n].append(ids[seen])
+    kps = [np.concatenate(k) for k in keypoints]
+    pids = [np.concatenate(p) for p in point_ids]
+    pairs = {}
+    for a in range(n):
+        for step in range(1, NEIGHBOURS + 1):
+            b = (a + step) % n
+            common, ia, ib = np.intersect1d(pids[a], pids[b], return_indices=True)
+            if len(common) >= 30:
+                pairs[(min(a, b), max(a, b))] = np.c_[ia, ib] if a < b else np.c_[ib, ia]
+    return kps, pairs
+
+
+def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders: dict) -> Path:
+    """A COLMAP project (images/, database.db, sparse/0, gt/) at ``size`` with ``n`` views."""
+    w, h = size
+    rw, rh = RENDER_W, round(RENDER_W * h / w)
+    poses = ring_poses(n)
+    key = (n, rw, rh)
+    if key not in renders:
+        renders[key] = render_views(poses, rw, rh)
+    K = set_camera(w, h)
+    kps, pairs = synthetic_matches(poses, K, w, h)
+    (root / "images").mkdir(parents=True)
+    names = [f"view_{i:04d}.jpg" for i in range(n)]
+    for name, img in zip(names, renders[key]):
+        big = cv2.resize(img[..., ::-1], (w, h), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(root / "images" / name), big, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    gt = pycolmap.Reconstruction()
+    db = pycolmap.Database.open(str(root / "database.db"))
+    try:
+        for i, ((R, C), name) in enumerate(zip(poses, names)):
+            cam_id = 1 if layout == "single" else i + 1
+            cam = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+                                  camera_id=cam_id)
+            if i == 0 or layout != "single":
+                gt.add_camera_with_trivial_rig(cam)
+                db.write_camera(cam, use_camera_id=True)
+            image = pycolmap.Image(name=name, camera_id=cam_id, image_id=i + 1)
+            gt.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ C))
+            db.write_image(image, use_image_id=True)
+            db.write_keypoints(i + 1, kps[i].astype(np.float32))
+        for (a, b), m in pairs.items():
+            g = pycolmap.TwoViewGeometry()
+            g.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            g.inlier_matches = m.astype(np.uint32)
+            db.write_two_view_geometry(a + 1, b + 1, g)
+    finally:
+        db.close()
+    for d in ("gt", "sparse/0"):
+        (root / d).mkdir(parents=True)
+    gt.write_binary(str(root / "gt"))
+    perturb(gt, 1.0, 0.01, 0).write_binary(str(root / "sparse" / "0"))
+    return root
+
+
+def timed(cmd: list[str]) -> tuple[int, float, float, str]:
+    """Exit code, wall seconds, peak RSS (GiB) of this one child (wait4), stderr tail."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        err.seek(0)
+        return os.waitstatus_to_exitcode(status), time.perf_counter() - t0, usage.ru_maxrss / 2**20, err.read()[-300:]
+
+
+@click.command()
+@click.option("--sizes", default="1920x1080,4032x3024", show_default=True)
+@click.option("--counts", default="50,100,200", show_default=True)
+@click.option("--layouts", default="single,per-image", show_default=True)
+@click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
+@click.option("--work", type=click.Path(path_type=Path), default=None, help="Keep the captures here.")
+def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path | None) -> None:
+    colporf_bin = str(Path(sys.executable).with_name("colporf"))
+    tmp = Path(tempfile.mkdtemp(prefix="colporf-scale-", dir=work))
+    renders: dict = {}
+    rows = []
+    try:
+        for size in sizes.split(","):
+            w, h = map(int, size.split("x"))
+            for n in map(int, counts.split(",")):
+                for layout in layouts.split(","):
+                    root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders)
+                    out = root / "out"
+                    args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "30"]
+                    code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
+                                                  "-o", str(out), "-q", *args])
+                    row = {"size": size, "images": n, "layout": layout, "exit": code, "wall_s": wall, "peak_rss_gib": rss,
+                           "target_gib": 4 + 0.01 * n, "error": err.strip().splitlines()[-1] if code else ""}
+                    if code == 0:
+                        rep = json.loads((out / "report.json").read_text())
+                        t = rep["timings_s"]
+                        row.update(ms_per_iter=t["per_iteration_ms"], feature_stage_s=t.get("feature_stage", 0.0),
+                                   pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"])
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                    shutil.rmtree(root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if feature_stage:
+        print("\n| size | images | layout | verified pairs | feature stage s | s per pair | peak RSS GiB |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            if r["exit"] == 0:
+                print(f"| {r['size']} | {r['images']} | {r['layout']} | {r['pairs']} | {r['feature_stage_s']:.1f} | "
+                      f"{r['feature_stage_s'] / r['pairs']:.3f} | {r['peak_rss_gib']:.2f} |")
+            else:
+                print(f"| {r['size']} | {r['images']} | {r['layout']} | failed: {r['error']} | | | |")
+        return
+    print("\n| size | images | layout | peak RSS GiB | target GiB | joint ms/iter | load s | wall s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if r["exit"] == 0:
+            print(f"| {r['size']} | {r['images']} | {r['layout']} | {r['peak_rss_gib']:.2f} | {r['target_gib']:.2f} | "
+                  f"{r['ms_per_iter']:.0f} | {r['check_and_load_s']:.1f} | {r['wall_s']:.0f} |")
+        else:
+            print(f"| {r['size']} | {r['images']} | {r['layout']} | failed: {r['error']} | | | | |")
+
+
+if __name__ == "__main__":
+    main()
