@@ -250,7 +250,7 @@ def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tup
     res = evaluate(read_model(out), gt_rec)
     record = {"row": key, "label": row.label, "config": asdict(row), "iters": iters, "wall_s": wall,
               "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
-              "feature_stage_s": report["timings_s"]["load_and_features"], "time_to_deg": time_to(traj, (0.2, 0.16)),
+              "feature_stage_s": report["timings_s"]["before_training"], "time_to_deg": time_to(traj, (0.2, 0.16)),
               "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
               "torch_threads": torch.get_num_threads(), "rotation_deg": res["rotation_deg"],
               "centre_mm": res["centre"], "num_images": res["num_images"], "cameras": report["cameras"],

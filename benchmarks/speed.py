@@ -80,7 +80,7 @@ def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, 
     hit = time_to(traj, (bar,))[f"{bar:g}"]
     shutil.rmtree(work / "out")
     return {"start_deg": traj[0]["rotation_deg"] if traj else None, "final_deg": traj[-1]["rotation_deg"] if traj else None,
-            "iters": conf.iters, "wall_s": wall, "feature_stage_s": report["timings_s"]["load_and_features"],
+            "iters": conf.iters, "wall_s": wall, "feature_stage_s": report["timings_s"]["before_training"],
             "hit": hit}
 
 

@@ -42,6 +42,8 @@ class FeatureConfig:
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
+    match_budget: float = 1e11  # features per image <= sqrt(budget / verified pairs): 9.2k for 1176 pairs,
+    # 4.5k for 5000 (matching time grows with features^2 per pair)
     chunk_images: int = 8  # images per extraction call (progress granularity)
     chunk_pairs: int = 64  # image pairs per matching call (progress granularity)
     min_images: int = 3  # a camera group refines its intrinsics only if seen in this many images

@@ -68,7 +68,12 @@ def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) 
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
     extract.max_image_size = conf.max_image_size
-    extract.sift.max_num_features, extract.sift.peak_threshold = conf.max_features, conf.peak_threshold
+    # matching costs about features^2 per pair: cap the features so the whole stage stays bounded
+    # (mouse, 1216 pairs of 1920x1440 photos at ~5.4k features: 0.17 s per pair on 2 cores)
+    n_features = int(min(conf.max_features, np.sqrt(conf.match_budget / max(len(pairs), 1))))
+    extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
+    logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
+                conf.max_image_size, len(pairs))
     match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
     match.use_gpu, match.num_threads = False, conf.threads
     verify.ransac.random_seed = 0

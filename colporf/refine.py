@@ -23,7 +23,7 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
-from .cameras import group_cameras, image_observations, set_freedom
+from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
 from .evidence import Evidence, evidence
@@ -138,8 +138,12 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         cameras = {}
         if conf.intrinsics.mode != "none":
             for k, cam_id in enumerate(scene.camera_ids):
-                cameras[cam_id] = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k],
-                                                 result.dist_delta[k])
+                cam = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k], result.dist_delta[k])
+                if invertible_fraction(cam) < invertible_fraction(start.cameras[cam_id]) - 1e-9:
+                    logger.warning("camera %d: the refined distortion is not invertible everywhere; kept as it was",
+                                   cam_id)
+                    continue
+                cameras[cam_id] = cam
         posed = updated_model(start, image_ids, R_out, C_out, cameras)
         chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages) else start
         timings["joint_stage"] = time.perf_counter() - t

@@ -57,7 +57,7 @@ def test_report_is_complete(default_refine: dict):
     assert report["final_losses"]["epipolar"] < 1.0  # px: the epipolar term converged
     assert len(report["loss_history"]) > 10
     assert report["settings"]["iters"] == 500
-    assert {"total", "load_and_features", "train", "per_iteration_ms"} <= set(report["timings_s"])
+    assert {"total", "before_training", "feature_stage", "train", "per_iteration_ms"} <= set(report["timings_s"])
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
     assert report["alignment_to_input"]["scale"] > 0
