@@ -27,12 +27,12 @@ from .cameras import group_cameras, image_observations, invertible_fraction, set
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
 from .evidence import Evidence, evidence
-from .features import adjust, densify
+from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
 from .scene import Scene, build_scene
-from .trainer import train
-from .workspace import build_workspace, to_user_names
+from .trainer import TrainResult, train
+from .workspace import Workspace, build_workspace, to_user_names
 from .writer import align_centres, refined_camera, sim3_apply, to_world, triangulate, updated_model
 
 
@@ -64,6 +64,44 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict) -> bool:
                        " against %.3f px / %d before it", name, new.mean_reprojection_error_px, new.observations,
                        ref.mean_reprojection_error_px, ref.observations)
     return kept
+
+
+def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, log: Path,
+                  show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """Denser SIFT + bundle adjustment, gated on the user's matches: (result, the model the joint
+    stage starts from, its evidence). A shared-camera result that is not kept is retried with
+    every COLMAP camera on its own; if neither is kept, the joint stage starts from the input."""
+    dense = densify(ws, conf.features, log, show_progress) if conf.features.densify else ws.database
+    feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress)
+    if not conf.features.bundle_adjust:
+        return feat, feat.rec, ev_in
+    ev = evidence(feat.rec, ws, log)
+    kept = gate("feature_stage", ev, ev_in, stages)
+    if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
+        logger.info("feature stage again with every COLMAP camera on its own")
+        feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress, share=False)
+        ev = evidence(feat.rec, ws, log)
+        kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
+    return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)
+
+
+def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
+                mode: str) -> tuple[pycolmap.Reconstruction, pycolmap.Sim3d]:
+    """``start`` with the trained poses (back in its frame by a robust Sim(3) on the centres) and
+    intrinsics; a camera whose refined distortion would stop being invertible keeps its own."""
+    R_w, C_w = to_world(scene.norm, result.R, result.C)
+    centres = np.stack([start.images[i].projection_center() for i in scene.image_ids])
+    sim = align_centres(C_w, centres, robust=True)
+    R_out, C_out = sim3_apply(sim, R_w, C_w)
+    cameras = {}
+    if mode != "none":
+        for k, cam_id in enumerate(scene.camera_ids):
+            cam = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k], result.dist_delta[k])
+            if invertible_fraction(cam) < invertible_fraction(start.cameras[cam_id]) - 1e-9:
+                logger.warning("camera %d: the refined distortion is not invertible everywhere; kept as it was", cam_id)
+                continue
+            cameras[cam_id] = cam
+    return updated_model(start, scene.image_ids, R_out, C_out, cameras), sim
 
 
 def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, work: Path,
@@ -106,21 +144,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
                     ev_in.mean_reprojection_error_px, ev_in.observations)
 
         t = time.perf_counter()
-        dense = densify(ws, conf.features, log, show_progress) if conf.features.densify else ws.database
-        feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress)
-        start, ev_start = feat.rec, ev_in
-        if conf.features.bundle_adjust:
-            ev = evidence(feat.rec, ws, log)
-            kept = gate("feature_stage", ev, ev_in, stages)
-            if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
-                logger.info("feature stage again with every COLMAP camera on its own")
-                feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress, share=False)
-                ev = evidence(feat.rec, ws, log)
-                kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
-            if kept:
-                start, ev_start = feat.rec, ev
-            else:
-                start = ws.rec
+        feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, log, show_progress)
         timings["feature_stage"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -131,20 +155,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         model = PoRFModel(scene, conf).to(device)
         timings["before_training"] = time.perf_counter() - t0
         result = train(model, conf, show_progress=show_progress)
-        R_w, C_w = to_world(scene.norm, result.R, result.C)
-        centres = np.stack([start.images[i].projection_center() for i in image_ids])
-        sim = align_centres(C_w, centres, robust=True)
-        R_out, C_out = sim3_apply(sim, R_w, C_w)
-        cameras = {}
-        if conf.intrinsics.mode != "none":
-            for k, cam_id in enumerate(scene.camera_ids):
-                cam = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k], result.dist_delta[k])
-                if invertible_fraction(cam) < invertible_fraction(start.cameras[cam_id]) - 1e-9:
-                    logger.warning("camera %d: the refined distortion is not invertible everywhere; kept as it was",
-                                   cam_id)
-                    continue
-                cameras[cam_id] = cam
-        posed = updated_model(start, image_ids, R_out, C_out, cameras)
+        posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
         chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages) else start
         timings["joint_stage"] = time.perf_counter() - t
 
