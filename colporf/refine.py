@@ -55,9 +55,10 @@ def check_output(out: Path, inputs: list[Path], overwrite: bool) -> None:
             raise ColporfError(f"output {out} overlaps the input {p}; choose another folder")
 
 
-def gate(name: str, new: Evidence, ref: Evidence, stages: dict) -> bool:
-    """Keep a stage only if it is not worse on the user's matches; record the decision."""
-    kept = new.not_worse_than(ref)
+def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence | None = None) -> bool:
+    """Keep a stage only if it is not worse on the user's matches than what it started from (and
+    than ``first``, the input, so tolerances cannot add up); record the decision."""
+    kept = new.not_worse_than(ref) and (first is None or new.not_worse_than(first))
     stages[name] = {"evidence": new.to_dict(), "kept": kept}
     if not kept:
         logger.warning("%s not kept: on the database's verified matches it gives %.3f px / %d observations,"
@@ -156,7 +157,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         timings["before_training"] = time.perf_counter() - t0
         result = train(model, conf, show_progress=show_progress)
         posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
-        chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages) else start
+        chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages, ev_in) else start
         timings["joint_stage"] = time.perf_counter() - t
 
         final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)

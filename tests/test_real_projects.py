@@ -12,8 +12,9 @@ import pycolmap
 
 from colporf.config import RefineConfig
 from colporf.evaluate import evaluate
+from colporf.evidence import OBSERVATION_NOISE
 from colporf.refine import load_scene
-from conftest import BUNDLED, run_cli, tree_hashes
+from conftest import BUNDLED, copy_project, run_cli, tree_hashes
 from variants import DISTORTION, distorted, layouts, upscaled
 
 ITERS = "60"  # the feature stage does most of the work; a short joint stage keeps the suite quick
@@ -44,11 +45,29 @@ def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict
 
 
 def never_worse(report: dict) -> None:
-    """The issue's rule, on the database's own matches: output error <= input's, observations >=."""
+    """The issue's rule, on the database's own matches: output error <= input's, observations >=
+    (up to the triangulator's noise)."""
     kept = [s["evidence"] for s in report["stages"].values() if s["kept"]]
     first, last = kept[0], kept[-1]
     assert last["mean_reprojection_error_px"] <= first["mean_reprojection_error_px"]
-    assert last["observations"] >= first["observations"]
+    assert last["observations"] >= (1 - OBSERVATION_NOISE) * first["observations"]
+
+
+def test_a_stage_that_makes_things_worse_is_not_kept(tmp_path: Path):
+    """A joint stage pushed off course (pose learning rate x200) is caught on the database's matches:
+    the output keeps the poses it started from, and the report says why."""
+    project = copy_project(tmp_path / "project")
+    out = tmp_path / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "40",
+                     "--no-feature-stage", "--set", "pose.lr=1.0", "--set", "pose.start=0", "-q")
+    assert result.exit_code == 0, result.stderr
+    assert "joint_stage not kept" in result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["stages"]["joint_stage"]["kept"] is False
+    rin, rout = pycolmap.Reconstruction(str(project / "sparse" / "0")), pycolmap.Reconstruction(str(out))
+    for i, im in rin.images.items():
+        assert np.abs(im.cam_from_world().matrix() - rout.images[i].cam_from_world().matrix()).max() < 1e-9
+    assert report["summary"]["max_rotation_change_deg"] < 1e-4  # arccos near 1: ~1e-6 deg of round-off
 
 
 def test_distorted_opencv_camera_per_image(tmp_path: Path):
