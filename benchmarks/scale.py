@@ -14,7 +14,7 @@ verified pairs grow linearly with N, as a video or walk-around capture's do. The
 exact poses perturbed by 1 deg / 1 %.
 
 Rows (each `colporf refine` is its own process; peak RSS of that process from wait4):
-- default: `--no-feature-stage --iters 30` (loading, scene, joint stage, evidence, triangulation,
+- default: `--no-feature-stage --iters 60` (loading, scene, joint stage, evidence, triangulation,
   writing): peak RSS against the target 4 GiB + 10 MB per image, and ms per joint iteration;
 - `--feature-stage`: `--iters 1` with the feature stage: its seconds against the verified pairs.
 """
@@ -39,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
 ms = importlib.util.module_from_spec(spec)
+sys.modules["make_scene"] = ms  # the render pool pickles its functions by module name
 spec.loader.exec_module(ms)
 
 import colporf  # noqa: E402,F401  (system zlib before pycolmap)
@@ -187,7 +188,7 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path 
                 for layout in layouts.split(","):
                     root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders)
                     out = root / "out"
-                    args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "30"]
+                    args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "60"]
                     code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
                                                   "-o", str(out), "-q", *args])
                     row = {"size": size, "images": n, "layout": layout, "exit": code, "wall_s": wall, "peak_rss_gib": rss,
