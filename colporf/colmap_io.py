@@ -12,10 +12,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from . import ColporfError, logger
+from .cameras import valid_pixels
 
 MODEL_FILES = ("cameras", "images", "points3D")
+VERIFIED = {
+    pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
+    pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
+    pycolmap.TwoViewGeometryConfiguration.PLANAR,
+    pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
+    pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
+    pycolmap.TwoViewGeometryConfiguration.CALIBRATED_RIG,
+}
+MIN_INLIERS = 15  # pairs with fewer verified inliers carry no usable geometry
+STEP = 1e-4  # Jacobian step in normalised units: well inside the linear range, far above round-off
 
 
 def model_format(sparse_dir: Path) -> str:
@@ -92,8 +104,6 @@ def read_images(images_dir: Path, names: list[str], sizes: list[tuple[int, int]]
     """Decode images into ``out`` ([sum w*h x 3] uint8 RGB, row-major from ``offsets``), area-
     downscaled to ``sizes``. EXIF orientation is ignored, as COLMAP ignores it: the pixels
     must be the ones its keypoints and cameras refer to."""
-    from tqdm import tqdm
-
     flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
     for k in tqdm(range(len(names)), desc="reading images", disable=not show_progress, dynamic_ncols=True):
         path = images_dir / names[k]
@@ -152,8 +162,6 @@ class Unprojector:
         return self._shifted[k]
 
     def __call__(self, cam_index: np.ndarray, uv: np.ndarray) -> Unprojection:
-        from .cameras import valid_pixels
-
         n = len(uv)
         x0, valid = np.zeros((n, 2)), np.zeros(n, bool)
         Gy, Gk = np.zeros((n, 2, 2)), np.zeros((n, 2, self.num_dist))
@@ -185,9 +193,6 @@ class Unprojector:
         return Unprojection(x0, Gy, Gk, valid)
 
 
-STEP = 1e-4  # Jacobian step in normalised units: well inside the linear range, far above round-off
-
-
 def pinhole_params(cam: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
     """(fx, fy), (cx, cy) of any perspective COLMAP camera."""
     return (np.array([cam.focal_length_x, cam.focal_length_y], dtype=np.float64),
@@ -203,10 +208,8 @@ class Matches:
     keypoints: dict[int, np.ndarray]  # image id -> [K x 2] COLMAP image coordinates (float64)
 
 
-def read_matches(database: Path, image_ids: list[int], min_inliers: int = 15) -> Matches:
+def read_matches(database: Path, image_ids: list[int], min_inliers: int = MIN_INLIERS) -> Matches:
     """Verified inlier matches between ``image_ids`` from a workspace database (the model's ids)."""
-    from .workspace import VERIFIED
-
     wanted = set(image_ids)
     db = pycolmap.Database.open(str(database))
     try:

@@ -31,6 +31,9 @@ from .config import FeatureConfig
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, native_stderr_to, triangulate
 
+MAX_FOCAL_CHANGE = 0.05  # the stage may move a camera's focal length by this fraction of where it started ...
+MAX_PP_CHANGE = 0.02  # ... and its principal point by this fraction of the image diagonal
+
 
 @dataclass
 class FeatureResult:
@@ -122,10 +125,6 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
         config.set_constant_cam_intrinsics(cam_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
-
-
-MAX_FOCAL_CHANGE = 0.05  # a BA round may move a focal length by this fraction ...
-MAX_PP_CHANGE = 0.02  # ... and a principal point by this fraction of the image diagonal
 
 
 def implausible(before: pycolmap.Camera, after: pycolmap.Camera) -> str:

@@ -160,6 +160,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages, ev_in) else start
         timings["joint_stage"] = time.perf_counter() - t
 
+        logger.info("re-triangulating the points with the refined cameras")
         final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
         shutil.rmtree(ws.root)
         (final.write_binary if fmt == "bin" else final.write_text)(str(staging))

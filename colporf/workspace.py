@@ -30,16 +30,7 @@ import pycolmap
 from PIL import Image as PILImage
 
 from . import ColporfError, logger
-
-VERIFIED = {
-    pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-    pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
-    pycolmap.TwoViewGeometryConfiguration.PLANAR,
-    pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
-    pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
-    pycolmap.TwoViewGeometryConfiguration.CALIBRATED_RIG,
-}
-MIN_INLIERS = 15  # pairs with fewer verified inliers carry no usable geometry
+from .colmap_io import MIN_INLIERS, VERIFIED
 KEYPOINT_MARGIN = 2.0  # px outside the image a keypoint may lie before the database is refused
 
 
@@ -52,7 +43,6 @@ class Workspace:
     database: Path
     rec: pycolmap.Reconstruction
     names: dict[int, str]  # image id -> the user's image name
-    num_pairs: int  # verified pairs between registered images, as read from the user's database
 
 
 def registered_ids(rec: pycolmap.Reconstruction) -> list[int]:
@@ -229,8 +219,7 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
         db.close()
     logger.info("workspace: %d images, %d cameras, %d verified pairs from %s", len(names), len(used_cams),
                 len(pairs), database)
-    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
-                     num_pairs=len(pairs))
+    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names)
 
 
 def to_user_names(ws_rec: pycolmap.Reconstruction, names: dict[int, str]) -> pycolmap.Reconstruction:
