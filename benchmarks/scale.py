@@ -74,8 +74,11 @@ def render_views(poses: list, w: int, h: int) -> list[np.ndarray]:
     set_camera(w, h)
     rng = np.random.default_rng(0)
     tex, bgtex = ms.SolidTexture(rng, kmin=ms.OBJ_K[0], kmax=ms.OBJ_K[1]), ms.SolidTexture(rng)
-    with multiprocessing.get_context("fork").Pool(2) as pool:
-        return pool.starmap(ms.render, [(R, C, tex, bgtex) for R, C in poses])
+    pool = multiprocessing.get_context("fork").Pool(2)  # close/join, not `with`: SIGTERM makes glog dump stacks
+    images = pool.starmap(ms.render, [(R, C, tex, bgtex) for R, C in poses])
+    pool.close()
+    pool.join()
+    return images
 
 
 def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0):
