@@ -14,15 +14,12 @@ per-image change. No ground truth exists for these captures: these are the GT-fr
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import click
 import numpy as np
+from timing import timed
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -31,17 +28,6 @@ CAPTURES = {  # name -> (model, images, database)
     "tank-matched": ("tank/sparse/0", "tank/images", "tank/database.db"),
     "mouse": ("mouse/sparse/0", "mouse/images", "mouse/database.db"),  # COLMAP 3.8 schema
 }
-
-
-def timed(cmd: list[str]) -> tuple[int, float, float, str]:
-    """Exit code, wall seconds, peak RSS (GiB) of this one child (wait4), stderr."""
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        err.seek(0)
-        return proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 2**20, err.read()
 
 
 def run(name: str, out_root: Path, extra: list[str]) -> dict:
@@ -92,7 +78,6 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...]) -> None:
             print(f"{head} | {stage} | {e['mean_reprojection_error_px']:.4f} | {e['observations']} | "
                   f"{'yes' if s['kept'] else 'no'} | {tail} |")
     (out_root / "real.json").write_text(json.dumps(rows, indent=1))
-    os.sync()
 
 
 if __name__ == "__main__":

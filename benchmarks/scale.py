@@ -24,12 +24,9 @@ from __future__ import annotations
 import importlib.util
 import json
 import multiprocessing
-import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import click
@@ -46,6 +43,7 @@ import colporf  # noqa: E402,F401  (system zlib before pycolmap)
 import pycolmap  # noqa: E402
 
 from colporf.evaluate import perturb  # noqa: E402
+from timing import timed  # noqa: E402
 
 RENDER_W = 480  # rendering width; images are upsampled from it
 NEIGHBOURS = 5  # ring neighbours on each side that share matches
@@ -163,16 +161,6 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
     return root
 
 
-def timed(cmd: list[str]) -> tuple[int, float, float, str]:
-    """Exit code, wall seconds, peak RSS (GiB) of this one child (wait4), stderr tail."""
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        err.seek(0)
-        return os.waitstatus_to_exitcode(status), time.perf_counter() - t0, usage.ru_maxrss / 2**20, err.read()[-300:]
-
-
 @click.command()
 @click.option("--sizes", default="1920x1080,4032x3024", show_default=True)
 @click.option("--counts", default="50,100,200", show_default=True)
@@ -195,7 +183,7 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path 
                     code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
                                                   "-o", str(out), "-q", *args])
                     row = {"size": size, "images": n, "layout": layout, "exit": code, "wall_s": wall, "peak_rss_gib": rss,
-                           "target_gib": 4 + 0.01 * n, "error": err.strip().splitlines()[-1] if code else ""}
+                           "target_gib": 4 + 0.01 * n, "error": err.strip().splitlines()[-1] if code and err.strip() else ""}
                     if code == 0:
                         rep = json.loads((out / "report.json").read_text())
                         t = rep["timings_s"]
