@@ -88,4 +88,4 @@ def test_intrinsics_move_per_physical_camera_and_only_where_freed():
     assert torch.equal(f[0], f[2]) and torch.equal(c[0], c[2]) and torch.equal(dk[0], dk[2])
     assert float(f[0, 0].detach()) > 300 and float(dk[0, 0].detach()) > 0
     assert torch.equal(f[1], torch.tensor([300.0, 300.0])) and torch.equal(c[1], torch.tensor([160.0, 120.0]))
-    assert float(dk[1, 0]) == 0
+    assert float(dk[1, 0].detach()) == 0
