@@ -226,7 +226,8 @@ def read_matches(database: Path, image_ids: list[int], min_inliers: int = MIN_IN
     finally:
         db.close()
     if not pairs:
-        raise ColporfError(f"the database {database.name} has no verified image pairs left between the registered images")
+        raise ColporfError(f"the database {database.name} has no verified image pairs left between the"
+                           " registered images")
     logger.info("read %d verified pairs from %s", len(pairs), database.name)
     return Matches(pairs, index, keypoints)
 

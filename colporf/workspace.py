@@ -100,6 +100,7 @@ def byte_copy(path: Path, dst: Path) -> Path:
 
 
 def safe_name(image_id: int, name: str) -> str:
+    """``<image_id><ext>``: what COLMAP sees; no spaces, folders or non-ASCII characters."""
     suffix = Path(name).suffix.lower()
     return f"{image_id:06d}{suffix if suffix.isascii() and suffix[1:].isalnum() else ''}"
 
@@ -115,8 +116,11 @@ def _link_images(rec: pycolmap.Reconstruction, images_dir: Path, dst: Path) -> d
     return names
 
 
+Geometries = list[tuple[int, int, pycolmap.TwoViewGeometry]]  # (model image id 1, id 2, verified geometry)
+
+
 def _read_user_matches(db: pycolmap.Database, source: Path, rec: pycolmap.Reconstruction,
-                       by_name: dict[str, int]) -> tuple[dict[int, np.ndarray], list[tuple[int, int, object]]]:
+                       by_name: dict[str, int]) -> tuple[dict[int, np.ndarray], Geometries]:
     """Keypoints (keyed by model id) and verified geometries of the user's database, checked."""
     db_images = {im.image_id: im for im in db.read_all_images()}
     db_cameras = {cam.camera_id: cam for cam in db.read_all_cameras()}
@@ -145,7 +149,8 @@ def _read_user_matches(db: pycolmap.Database, source: Path, rec: pycolmap.Recons
             if not np.all(np.isfinite(kp[:, :2])):
                 raise ColporfError(f"database {source} has non-finite keypoints for image {name}")
             lo, hi = kp[:, :2].min(0), kp[:, :2].max(0)
-            if (lo < -KEYPOINT_MARGIN).any() or hi[0] > cam.width + KEYPOINT_MARGIN or hi[1] > cam.height + KEYPOINT_MARGIN:
+            limit = np.array([cam.width, cam.height]) + KEYPOINT_MARGIN
+            if (lo < -KEYPOINT_MARGIN).any() or (hi > limit).any():
                 raise ColporfError(
                     f"database {source} has keypoints of image {name} outside its {cam.width}x{cam.height}"
                     " frame: the database was made from other images"
