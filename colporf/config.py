@@ -38,7 +38,7 @@ class IntrinsicsConfig:
 
 @dataclass
 class FeatureConfig:
-    densify: bool = True  # re-extract denser SIFT (private copy) and match it on the verified pairs
+    densify: bool = True  # re-extract denser SIFT (private workspace) and match it on the verified pairs
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)

@@ -96,7 +96,7 @@ def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, 
     """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator),
     in a copy of ``rec`` (pycolmap replaces the points of the model it is given).
 
-    ``database`` must be a private copy: its cameras are set to the model's first, since
+    ``database`` must be a workspace database (never the user's): its cameras are set to the model's first, since
     COLMAP requires them to agree (a model given other intrinsics than SfM's would fail).
     """
     work.mkdir(parents=True, exist_ok=True)
