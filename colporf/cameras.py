@@ -130,6 +130,14 @@ def apply_groups(rec: pycolmap.Reconstruction, grouped: pycolmap.Reconstruction,
     return out
 
 
+def intrinsics_change(before: pycolmap.Camera, after: pycolmap.Camera) -> tuple[float, float]:
+    """(relative change of the mean focal length, principal point shift in px)."""
+    df = after.mean_focal_length() / before.mean_focal_length() - 1
+    dpp = float(np.hypot(after.principal_point_x - before.principal_point_x,
+                         after.principal_point_y - before.principal_point_y))
+    return df, dpp
+
+
 def valid_pixels(cam: pycolmap.Camera, uv: np.ndarray, tol: float = 0.05) -> np.ndarray:
     """Image points [P x 2] the camera model unprojects to a unique ray: finite, back-projecting
     onto themselves within ``tol`` px, and with an orientation-preserving local map (a

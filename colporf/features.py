@@ -25,8 +25,8 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
-from .cameras import (CameraGroup, apply_groups, group_cameras, image_observations, invertible_fraction,
-                      regrouped, set_freedom)
+from .cameras import (CameraGroup, apply_groups, group_cameras, image_observations, intrinsics_change,
+                      invertible_fraction, regrouped, set_freedom)
 from .config import FeatureConfig
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, native_stderr_to, triangulate
@@ -129,9 +129,7 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
 
 def implausible(before: pycolmap.Camera, after: pycolmap.Camera) -> str:
     """Why a bundle adjustment's camera is not believable, or ''."""
-    df = after.mean_focal_length() / before.mean_focal_length() - 1
-    dpp = float(np.hypot(after.principal_point_x - before.principal_point_x,
-                         after.principal_point_y - before.principal_point_y))
+    df, dpp = intrinsics_change(before, after)
     if not np.all(np.isfinite(after.params)):
         return "non-finite parameters"
     if abs(df) > MAX_FOCAL_CHANGE:

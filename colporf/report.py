@@ -10,6 +10,7 @@ import pycolmap
 import torch
 
 from . import __version__, logger
+from .cameras import intrinsics_change
 from .config import RefineConfig
 from .features import FeatureResult
 from .geometry import rotation_angle_deg
@@ -33,8 +34,7 @@ def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, 
     flags = []
     for cam_id in sorted({rec.images[i].camera_id for i in image_ids}):
         a, b = rec.cameras[cam_id], final.cameras[cam_id]
-        df = b.mean_focal_length() / a.mean_focal_length() - 1
-        dpp = float(np.hypot(b.principal_point_x - a.principal_point_x, b.principal_point_y - a.principal_point_y))
+        df, dpp = intrinsics_change(a, b)
         if abs(df) > FOCAL_FLAG or dpp > PP_FLAG * min(a.width, a.height):
             flags.append(f"camera {cam_id}: focal length {a.mean_focal_length():.1f} -> {b.mean_focal_length():.1f}"
                          f" ({100 * df:+.1f} %), principal point moved {dpp:.1f} px")
