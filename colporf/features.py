@@ -46,20 +46,11 @@ class FeatureResult:
     log: list[dict] = field(default_factory=list)
 
 
-def verified_pairs(database: Path) -> list[tuple[int, int]]:
-    db = pycolmap.Database.open(str(database))
-    try:
-        pair_ids, geoms = db.read_two_view_geometries()
-    finally:
-        db.close()
-    return [pycolmap.pair_id_to_image_pair(p) for p, g in zip(pair_ids, geoms) if len(g.inlier_matches)]
-
-
 def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) -> Path:
     """A new workspace database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
     Extraction and matching run in chunks, for progress with a time estimate."""
-    pairs = verified_pairs(ws.database)
+    pairs = ws.pairs
     dense = ws.root / "database_dense.db"
     shutil.copyfile(ws.database, dense)
     db = pycolmap.Database.open(str(dense))

@@ -43,6 +43,7 @@ class Workspace:
     database: Path
     rec: pycolmap.Reconstruction
     names: dict[int, str]  # image id -> the user's image name
+    pairs: list[tuple[int, int]]  # image ids of the verified pairs written to ``database``
 
 
 def registered_ids(rec: pycolmap.Reconstruction) -> list[int]:
@@ -224,7 +225,8 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
         db.close()
     logger.info("workspace: %d images, %d cameras, %d verified pairs from %s", len(names), len(used_cams),
                 len(pairs), database)
-    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names)
+    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
+                     pairs=[(m1, m2) for m1, m2, _ in pairs])
 
 
 def to_user_names(ws_rec: pycolmap.Reconstruction, names: dict[int, str]) -> pycolmap.Reconstruction:
