@@ -138,10 +138,11 @@ def intrinsics_change(before: pycolmap.Camera, after: pycolmap.Camera) -> tuple[
     return df, dpp
 
 
-def valid_pixels(cam: pycolmap.Camera, uv: np.ndarray, tol: float = 0.05) -> np.ndarray:
-    """Image points [P x 2] the camera model unprojects to a unique ray: finite, back-projecting
-    onto themselves within ``tol`` px, and with an orientation-preserving local map (a
-    distortion that folds over converges to the wrong branch, or not at all)."""
+def checked_unprojection(cam: pycolmap.Camera, uv: np.ndarray, tol: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised coordinates [P x 2] of image points ``uv`` (zeros where invalid) and which of
+    them the camera model unprojects to a unique ray [P]: finite, back-projecting onto themselves
+    within ``tol`` px, and with an orientation-preserving local map (a distortion that folds
+    over converges to the wrong branch, or not at all)."""
     uv = np.ascontiguousarray(uv, dtype=np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
         x = cam.cam_from_img(uv)
@@ -157,7 +158,7 @@ def valid_pixels(cam: pycolmap.Camera, uv: np.ndarray, tol: float = 0.05) -> np.
             J.append((a - b) / (2 * h))
         det = J[0][:, 0] * J[1][:, 1] - J[0][:, 1] * J[1][:, 0]
         ok &= np.isfinite(det) & (det > 0)
-    return ok
+    return np.where(ok[:, None], x, 0.0), ok
 
 
 def coverage_grid(cam: pycolmap.Camera, n: int = 48) -> np.ndarray:
@@ -170,4 +171,4 @@ def coverage_grid(cam: pycolmap.Camera, n: int = 48) -> np.ndarray:
 
 def invertible_fraction(cam: pycolmap.Camera) -> float:
     """Fraction of the image (on a grid) where the camera model has a unique inverse."""
-    return float(valid_pixels(cam, coverage_grid(cam)).mean())
+    return float(checked_unprojection(cam, coverage_grid(cam))[1].mean())

@@ -15,7 +15,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
-from .cameras import valid_pixels
+from .cameras import checked_unprojection
 
 MODEL_FILES = ("cameras", "images", "points3D")
 VERIFIED = {
@@ -125,7 +125,7 @@ class Unprojection:
     initial parameters and dk is a change of the distortion parameters. Exact for
     undistorted models (Gy = I, Gk zero); for distorted ones the neglected terms are
     second order in the (small, bounded) intrinsics residual. ``valid`` marks points the
-    model unprojects to a unique ray (see ``cameras.valid_pixels``); the others are zeros.
+    model unprojects to a unique ray (see ``cameras.checked_unprojection``); the others are zeros.
     """
 
     x0: np.ndarray  # [P x 2]
@@ -168,10 +168,7 @@ class Unprojector:
         for k in np.unique(cam_index):
             sel = np.nonzero(cam_index == k)[0]
             cam, p = self.cameras[k], np.ascontiguousarray(uv[sel], dtype=np.float64)
-            ok = valid_pixels(cam, p)
-            with np.errstate(invalid="ignore"):
-                x = cam.cam_from_img(p)
-            x0[sel] = np.where(ok[:, None], x, 0.0)
+            x0[sel], ok = checked_unprojection(cam, p)
             valid[sel] = ok
             if not len(cam.extra_params_idxs()):
                 Gy[sel] = np.eye(2)
