@@ -30,30 +30,48 @@ def pose_errors(names: list[str], R: np.ndarray, C: np.ndarray, ref: dict) -> tu
     return float(rotation_angle_deg(R_g, R_a).mean()), float(np.linalg.norm(C_a - C_g, axis=1).mean())
 
 
+def intrinsics_errors(names: list[str], f: np.ndarray, c: np.ndarray, ref: dict) -> dict[str, float]:
+    """Mean relative focal error and principal point error (px) of per-image intrinsics f, c [N x 2]."""
+    f_g = np.array([[ref[n].focal_length_x, ref[n].focal_length_y] for n in names])
+    c_g = np.array([[ref[n].principal_point_x, ref[n].principal_point_y] for n in names])
+    return {"focal_rel": float(np.abs(f / f_g - 1).mean()), "pp_px": float(np.linalg.norm(c - c_g, axis=1).mean())}
+
+
 def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, database: Path | None,
                   reference: pycolmap.Reconstruction, show_progress: bool) -> tuple[list[dict], dict, float]:
-    """colporf refine with its trajectory: [{iteration, train_s, wall_s, rotation_deg, centre}], the
-    report, and the wall seconds of the whole refine. Entry 0 is the joint optimisation's start
-    (after the feature stage)."""
+    """colporf refine with its trajectory: [{iteration, train_s, wall_s, rotation_deg, centre, focal_rel,
+    pp_px}], the report, and the wall seconds of the whole refine. Entry 0 is the joint
+    optimisation's start (after the feature stage), the last one its (iterate-averaged) result."""
     ref, traj, orig_train = camera_poses(reference), [], cref.train
+    ref_cams = {im.name: reference.cameras[im.camera_id] for im in reference.images.values()}
 
     def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
         snaps = []
-        hook = model.pose.register_forward_hook(lambda _m, _i, o: None if torch.is_grad_enabled() else snaps.append(
-            tuple(x.detach().double().cpu().numpy() for x in o)))
+
+        def snapshot(_m, _i, out) -> None:  # the trainer's no-grad pose() calls are its log points
+            if not torch.is_grad_enabled():
+                f, c, _ = model.intrinsics()
+                snaps.append(tuple(x.detach().double().cpu().numpy() for x in (*out, f, c)))
+
+        hook = model.pose.register_forward_hook(snapshot)
         try:
             result = orig_train(model, conf, show_progress)
         finally:
             hook.remove()
-        # history entry `it` holds the poses after it + 1 optimiser steps; the last snapshot is the
-        # final pose() call after the loop (the same poses as the last entry)
+        # history entry `it` holds the poses after it + 1 optimiser steps; the result's poses are
+        # the iterate average (PoseConfig.average), recorded as the last entry
+        s = model.scene
         its = [0] + [h["iteration"] + 1 for h in result.history]
         train_s = [0.0] + [h["seconds"] for h in result.history]
-        snaps = [(model.scene.R0.double().cpu().numpy(), model.scene.C0.double().cpu().numpy())] + snaps[:-1]
-        if len(snaps) == len(its):
-            for it, ts, (R, C) in zip(its, train_s, snaps):
-                rot, cen = pose_errors(model.scene.names, R, C, ref)
-                traj.append({"iteration": it, "train_s": ts, "rotation_deg": rot, "centre": cen})
+        snaps = [tuple(x.double().cpu().numpy() for x in (s.R0, s.C0, s.f0, s.c0))] + snaps
+        snaps.append((result.R, result.C, result.focal, result.pp))
+        if len(snaps) == len(its) + 1:
+            for k, (it, ts, (R, C, f, c)) in enumerate(zip(its + its[-1:], train_s + train_s[-1:], snaps)):
+                rot, cen = pose_errors(s.names, R, C, ref)
+                point = {"iteration": it, "train_s": ts, "rotation_deg": rot, "centre": cen}
+                cam = s.cam_index.cpu().numpy()
+                point.update(intrinsics_errors(s.names, f[cam], c[cam], ref_cams))
+                traj.append(point | ({"averaged": True} if k == len(its) else {}))
         return result
 
     cref.train, t0 = train_logged, time.perf_counter()

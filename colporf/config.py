@@ -21,6 +21,8 @@ class PoseConfig:
     layers: int = 2  # PoRF hidden layers after the input layer (paper: 2)
     alpha: float = 0.01  # output scale of the residual (paper: 0.01)
     lr: float = 5e-3  # Adam learning rate of the pose parameters, cosine-decayed (paper: 5e-4, constant)
+    average: float = 0.2  # the result is the mean residual over this final fraction of the iterations
+    # (iterate averaging: Adam's step-to-step jitter averages out; 0 = the last iterate)
     start: float = 0.2  # fraction of the iterations before poses move: photometric gradients of the
     # initial sphere are noise (rendering-only runs from the start diverge: 45 deg on the bundled scene)
 
@@ -56,9 +58,12 @@ class FeatureConfig:
 
 @dataclass
 class FieldConfig:
-    kind: Literal["grid", "mlp"] = "grid"  # dense multi-resolution grid, or the paper's NeuS MLP
+    kind: Literal["grid", "triplane", "mlp"] = "grid"  # dense multi-resolution grid, K-Planes tri-planes,
+    # or the paper's NeuS MLP
     resolutions: tuple[int, ...] = (32, 64, 128)  # grid levels over the contracted cube [-2, 2]^3
     channels: int = 4  # features per grid level
+    plane_resolutions: tuple[int, ...] = (64, 128, 256, 512)  # tri-plane levels (kind=triplane)
+    plane_channels: int = 4  # features per tri-plane level
     hidden: int = 64  # width of the small SDF and colour heads of the grid field
     geo_features: int = 15  # geometry feature passed from the SDF to the colour head
     coarse_to_fine: tuple[float, float] = (0.05, 0.5)  # progress span over which finer levels fade in
@@ -101,6 +106,8 @@ class RefineConfig:
     iters: int = 500  # joint-optimisation iterations: ~2 min for 49 images at 800x600 on 2 CPU cores
     # (DTU scan65, row U: 0.188-0.192 deg; 1000 iterations gave 0.164-0.168 in 3.7 min)
     seed: int = 0
+    holdout: float = 0.1  # share of the verified pairs that no stage sees: the joint stage is kept only if
+    # their matches agree better with its cameras than with the feature stage's (0 = decide on all matches)
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations
     log_every: int = 25  # loss history period

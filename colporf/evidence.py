@@ -9,6 +9,11 @@ scan65: a feature stage that took the rotation error from 0.70 to 0.19 deg and t
 from 0.579 to 0.574 px kept 24254 of 24259 observations, -0.02 %). Neither stage is fitted to
 these matches directly: the feature stage uses its own denser SIFT, the joint stage renders
 pixels (the input was fitted to them by the user's SfM, which favours it).
+
+That check cannot tell the feature stage from the joint stage (both are near the same optimum
+and both saw these matches, one through its BA tracks, the other through the epipolar term), so
+the choice between them is made on pairs that no stage saw (``Workspace.heldout``): the mean
+Sampson distance of their matches under each stage's poses and cameras (:func:`heldout_error`).
 """
 
 from __future__ import annotations
@@ -16,11 +21,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
-from .workspace import Workspace
+from .cameras import checked_unprojection
+from .workspace import HeldOutPair, Workspace
 from .writer import triangulate
 
+HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
+# wrong matches a verified pair still holds weigh the same under every candidate
 OBSERVATION_NOISE = 0.001  # relative loss of observations below which two camera sets count as equal
 
 
@@ -43,3 +52,34 @@ def evidence(rec: pycolmap.Reconstruction, ws: Workspace, log: Path) -> Evidence
     tri = triangulate(rec, ws.database, ws.images, ws.root / "evidence", log)
     return Evidence(float(tri.compute_mean_reprojection_error()), int(tri.compute_num_observations()),
                     int(tri.num_points3D()))
+
+
+def _sampson_px(rec: pycolmap.Reconstruction, pair: HeldOutPair) -> tuple[np.ndarray, np.ndarray]:
+    """Sampson distances (px, mean focal length of the two cameras) of one pair's matches, and
+    which matches both camera models unproject."""
+    im1, im2 = rec.images[pair.image_id1], rec.images[pair.image_id2]
+    cam1, cam2 = rec.cameras[im1.camera_id], rec.cameras[im2.camera_id]
+    x1, ok1 = checked_unprojection(cam1, pair.uv1)
+    x2, ok2 = checked_unprojection(cam2, pair.uv2)
+    rel = im2.cam_from_world() * im1.cam_from_world().inverse()
+    t = np.asarray(rel.translation)
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ rel.rotation.matrix()
+    h1, h2 = np.c_[x1, np.ones(len(x1))], np.c_[x2, np.ones(len(x2))]
+    Ex1, Etx2 = h1 @ E.T, h2 @ E
+    num = np.einsum("ij,ij->i", h2, Ex1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    focal = 0.5 * (cam1.mean_focal_length() + cam2.mean_focal_length())
+    return np.sqrt(num / np.maximum(den, 1e-300)) * focal, ok1 & ok2
+
+
+def heldout_error(recs: dict[str, pycolmap.Reconstruction], heldout: list[HeldOutPair]) -> dict[str, float]:
+    """Mean capped Sampson distance (px) of the held-out matches under each model in ``recs``, on
+    the matches that every model unprojects (all candidates are scored on the same set)."""
+    per_model: dict[str, list[np.ndarray]] = {k: [] for k in recs}
+    for pair in heldout:
+        dists = {k: _sampson_px(rec, pair) for k, rec in recs.items()}
+        ok = np.logical_and.reduce([v[1] for v in dists.values()])
+        for k, (d, _) in dists.items():
+            per_model[k].append(np.minimum(d[ok], HELDOUT_CAP))
+    return {k: float(np.concatenate(v).mean()) if v and sum(map(len, v)) else float("nan")
+            for k, v in per_model.items()}

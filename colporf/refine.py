@@ -11,6 +11,7 @@ written whole or not at all; the inputs are only read.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -26,7 +27,7 @@ from . import ColporfError, logger
 from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
-from .evidence import Evidence, evidence
+from .evidence import Evidence, evidence, heldout_error
 from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
@@ -86,6 +87,25 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)
 
 
+def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
+               ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
+    """Keep the joint stage's cameras only if the held-out pairs' matches agree better with them
+    than with the cameras it started from; without held-out pairs, only if the user's matches
+    are not worse (:func:`gate`). Both measures go into ``stages``."""
+    err = heldout_error({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
+    stages["heldout"] = {"pairs": len(ws.heldout), "matches": int(sum(len(p.uv1) for p in ws.heldout)),
+                         "sampson_px": err}
+    if not (np.isfinite(err["joint"]) and np.isfinite(err["start"])):
+        kept = gate("joint_stage", ev, ev_start, stages, ev_in)
+        stages["joint_stage"]["decided_by"] = "evidence"
+        return kept
+    kept = bool(err["joint"] < err["start"])
+    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout"}
+    logger.info("held-out matches: %.4f px with the joint stage's cameras, %.4f px with its start: %s",
+                err["joint"], err["start"], "kept" if kept else "not kept")
+    return kept
+
+
 def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
                 mode: str) -> tuple[pycolmap.Reconstruction, pycolmap.Sim3d]:
     """``start`` with the trained poses (back in its frame by a robust Sim(3) on the centres) and
@@ -103,6 +123,22 @@ def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResul
                 continue
             cameras[cam_id] = cam
     return updated_model(start, scene.image_ids, R_out, C_out, cameras), sim
+
+
+FIELD_FILE = "field.pt"
+
+
+def save_field(path: Path, model: PoRFModel, scene: Scene, sim: pycolmap.Sim3d, joint_kept: bool) -> None:
+    """The trained scene field with what maps its normalised frame to the output's world frame
+    (x_out = s R (x_norm * scale + centre) + t), for ``colporf mesh``."""
+    torch.save({
+        "field_config": dataclasses.asdict(model.conf.field),
+        "state": {k: v.detach().cpu() for k, v in model.field.state_dict().items()},
+        "centre": scene.norm.centre.tolist(), "scale": float(scene.norm.scale),
+        "sim": {"scale": float(sim.scale), "rotation": sim.rotation.matrix().tolist(),
+                "translation": np.asarray(sim.translation).tolist()},
+        "joint_kept": joint_kept,
+    }, path)
 
 
 def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, work: Path,
@@ -135,7 +171,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     timings: dict[str, float] = {}
     try:
         log = staging / "colmap.log"
-        ws = build_workspace(rec, images_dir, database, staging / "work")
+        ws = build_workspace(rec, images_dir, database, staging / "work", conf.holdout)
         image_ids = sorted(ws.names, key=ws.names.get)
         images = load_images(rec, image_ids, images_dir, conf.render.max_image_size, show_progress)
         timings["check_and_load"] = time.perf_counter() - t0
@@ -157,7 +193,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         timings["before_training"] = time.perf_counter() - t0
         result = train(model, conf, show_progress=show_progress)
         posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
-        chosen = posed if gate("joint_stage", evidence(posed, ws, log), ev_start, stages, ev_in) else start
+        chosen = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages) else start
         timings["joint_stage"] = time.perf_counter() - t
 
         logger.info("re-triangulating the points with the refined cameras")
@@ -168,6 +204,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
         report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
                              timings, device)
         (staging / "report.json").write_text(json.dumps(report, indent=1))
+        save_field(staging / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])
         plot_report(report, staging / "report.png")
         if out_dir.exists():  # --overwrite: swap only once the new model is complete
             old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from . import ColporfError
@@ -58,6 +59,8 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> T
     R0 = model.scene.R0.detach().cpu().numpy()
     C0 = model.scene.C0.detach().cpu().numpy()
     history: list[dict[str, float]] = []
+    avg_from = conf.iters - max(round(conf.pose.average * conf.iters), 1)  # last iterate when average = 0
+    sums: list[Tensor] = []
     start = time.perf_counter()
     bar = tqdm(range(conf.iters), desc="refine", disable=not show_progress, dynamic_ncols=True, mininterval=0.5)
     for it in bar:
@@ -71,6 +74,10 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> T
         opt.zero_grad(set_to_none=True)
         terms["total"].backward()
         opt.step()
+        if it >= avg_from:
+            with torch.no_grad():
+                now = [model.pose.residual(), *model.intrinsics()]
+                sums = now if not sums else [a + b for a, b in zip(sums, now)]
         if it % conf.log_every == 0 or it == conf.iters - 1:
             with torch.no_grad():
                 R, C = (t.cpu().numpy() for t in model.pose())
@@ -83,8 +90,8 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> T
                             inl=f"{rec['inlier_rate']:.2f}", drot=f"{rec['mean_rotation_update_deg']:.3f}deg")
     bar.close()
     with torch.no_grad():
-        R, C = model.pose()
-        f, c, dk = model.intrinsics()
+        d, f, c, dk = (v / (conf.iters - avg_from) for v in sums)
+        R, C = model.pose.compose(d)
     return TrainResult(
         R=R.double().cpu().numpy(), C=C.double().cpu().numpy(),
         focal=f.double().cpu().numpy(), pp=c.double().cpu().numpy(),

@@ -11,7 +11,10 @@ spaces), so everything COLMAP touches is rebuilt here, with the model as the tru
 - ``database.db``: the model's cameras, rigs, frames and images (with those safe names and the
   model's ids), plus the user database's keypoints and verified two-view geometries, mapped
   onto the model by image name and checked (sizes, keypoint bounds, match indices);
-- ``rec``: a copy of the model with the safe names, for COLMAP calls on the workspace.
+- ``rec``: a copy of the model with the safe names, for COLMAP calls on the workspace;
+- ``heldout``: a fixed share of the verified pairs, kept out of ``database.db``, so no stage is
+  fitted to their matches: the final check between the feature and the joint stage
+  (:func:`colporf.evidence.heldout_error`).
 
 The user's database is read from a byte copy (pycolmap upgrades old schemas on open) and
 never opened in place.
@@ -22,7 +25,9 @@ from __future__ import annotations
 import os
 import shutil
 import sqlite3
-from dataclasses import dataclass
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +49,36 @@ class Workspace:
     rec: pycolmap.Reconstruction
     names: dict[int, str]  # image id -> the user's image name
     pairs: list[tuple[int, int]]  # image ids of the verified pairs written to ``database``
+    heldout: list["HeldOutPair"] = field(default_factory=list)  # verified pairs kept out of ``database``
+
+
+@dataclass
+class HeldOutPair:
+    """The user's verified matches of one image pair that no stage sees: keypoints [M x 2]."""
+
+    image_id1: int
+    image_id2: int
+    uv1: np.ndarray
+    uv2: np.ndarray
+
+
+def split_heldout(pairs: list[tuple[int, int]], names: dict[int, str], fraction: float,
+                  min_pairs: int = 3) -> set[tuple[int, int]]:
+    """A deterministic ``fraction`` of the pairs (ordered by a hash of their image names, so the
+    same project always gives the same split), skipping a pair whose images would keep fewer than
+    ``min_pairs`` pairs: holding out must not cut an image off."""
+    degree = Counter(i for pair in pairs for i in pair)
+    target = int(fraction * len(pairs))
+    order = sorted(pairs, key=lambda p: zlib.crc32("|".join(sorted((names[p[0]], names[p[1]]))).encode()))
+    held: set[tuple[int, int]] = set()
+    for a, b in order:
+        if len(held) >= target:
+            break
+        if degree[a] > min_pairs and degree[b] > min_pairs:
+            held.add((a, b))
+            degree[a] -= 1
+            degree[b] -= 1
+    return held
 
 
 def registered_ids(rec: pycolmap.Reconstruction) -> list[int]:
@@ -179,8 +214,10 @@ def _read_user_matches(db: pycolmap.Database, source: Path, rec: pycolmap.Recons
     return keypoints, pairs
 
 
-def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, root: Path) -> Workspace:
-    """Check the images and the database against the model and build the private workspace in ``root``."""
+def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, root: Path,
+                    holdout: float = 0.0) -> Workspace:
+    """Check the images and the database against the model and build the private workspace in
+    ``root``; a ``holdout`` share of the verified pairs goes to ``Workspace.heldout`` instead."""
     check_images(rec, images_dir)
     root.mkdir(parents=True, exist_ok=True)
     user_copy = byte_copy(database, root)
@@ -200,6 +237,14 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
         db.close()
     user_copy.unlink()
 
+    held = split_heldout([(m1, m2) for m1, m2, _ in pairs], names, holdout)
+    heldout = []
+    for m1, m2, geom in pairs:
+        if (m1, m2) in held:
+            inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
+            heldout.append(HeldOutPair(m1, m2, keypoints[m1][inl[:, 0], :2].astype(np.float64),
+                                       keypoints[m2][inl[:, 1], :2].astype(np.float64)))
+    pairs = [p for p in pairs if (p[0], p[1]) not in held]
     ws_rec = pycolmap.Reconstruction(rec)
     for image_id, name in names.items():
         ws_rec.images[image_id].name = safe_name(image_id, name)
@@ -223,10 +268,10 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
             db.write_two_view_geometry(m1, m2, geom)
     finally:
         db.close()
-    logger.info("workspace: %d images, %d cameras, %d verified pairs from %s", len(names), len(used_cams),
-                len(pairs), database)
+    logger.info("workspace: %d images, %d cameras, %d verified pairs from %s (%d more held out)", len(names),
+                len(used_cams), len(pairs), database, len(heldout))
     return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
-                     pairs=[(m1, m2) for m1, m2, _ in pairs])
+                     pairs=[(m1, m2) for m1, m2, _ in pairs], heldout=heldout)
 
 
 def to_user_names(ws_rec: pycolmap.Reconstruction, names: dict[int, str]) -> pycolmap.Reconstruction:

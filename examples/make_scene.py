@@ -15,6 +15,7 @@ import sqlite3
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -196,21 +197,21 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
     return s, R, md - s * R @ ms
 
 
-def run_sfm() -> pycolmap.Reconstruction:
+def run_sfm(out: Path) -> pycolmap.Reconstruction:
     """COLMAP SfM (CPU SIFT, one shared SIMPLE_RADIAL camera, exhaustive matching)."""
-    db = OUT / "database.db"
+    db = out / "database.db"
     reader = pycolmap.ImageReaderOptions(camera_model="SIMPLE_RADIAL")
     extract = pycolmap.FeatureExtractionOptions(num_threads=THREADS, use_gpu=False)
-    pycolmap.extract_features(db, OUT / "images", camera_mode=pycolmap.CameraMode.SINGLE,
+    pycolmap.extract_features(db, out / "images", camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extract, device=pycolmap.Device.cpu)
     match = pycolmap.FeatureMatchingOptions(num_threads=THREADS, use_gpu=False)
     pycolmap.match_exhaustive(db, matching_options=match, device=pycolmap.Device.cpu)
     opts = pycolmap.IncrementalPipelineOptions(num_threads=THREADS, random_seed=SEED)
     with tempfile.TemporaryDirectory() as tmp:
-        recs = pycolmap.incremental_mapping(db, OUT / "images", tmp, options=opts)
+        recs = pycolmap.incremental_mapping(db, out / "images", tmp, options=opts)
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    (OUT / "sparse" / "0").mkdir(parents=True)
-    rec.write(OUT / "sparse" / "0")
+    (out / "sparse" / "0").mkdir(parents=True)
+    rec.write(out / "sparse" / "0")
     con = sqlite3.connect(db, isolation_level=None)  # autocommit; VACUUM needs no open txn
     con.execute("DELETE FROM descriptors")  # keep the database small
     con.execute("VACUUM")
@@ -238,12 +239,19 @@ def report(rec: pycolmap.Reconstruction, gt: pycolmap.Reconstruction) -> None:
           f"(true fx=fy={FX}, cx={CX}, cy={CY})")
 
 
-def main() -> None:
+def main(out: Path = OUT, textures: Callable[[np.random.Generator], tuple] | None = None,
+         min_registered: float = 1.0) -> None:
+    """Render the views into ``out`` and run SfM; ``textures(rng)`` -> (object, background)
+    texture callables replaces the default ones (benchmarks/plain_scene.py: a low-texture variant,
+    where SfM may register only ``min_registered`` of the views)."""
     t0 = time.time()
     rng = np.random.default_rng(SEED)
-    shutil.rmtree(OUT, ignore_errors=True)
-    (OUT / "images").mkdir(parents=True)
-    tex, bgtex = SolidTexture(rng, kmin=OBJ_K[0], kmax=OBJ_K[1]), SolidTexture(rng)
+    shutil.rmtree(out, ignore_errors=True)
+    (out / "images").mkdir(parents=True)
+    if textures is None:
+        tex, bgtex = SolidTexture(rng, kmin=OBJ_K[0], kmax=OBJ_K[1]), SolidTexture(rng)
+    else:
+        tex, bgtex = textures(rng)
     poses = make_poses(rng)
     names = [f"{i:03d}.png" for i in range(len(poses))]
     pool = multiprocessing.Pool(2)  # close/join, not `with`: SIGTERM makes glog dump stacks
@@ -251,18 +259,18 @@ def main() -> None:
     pool.close()
     pool.join()
     for img, name in zip(imgs, names):
-        cv2.imwrite(str(OUT / "images" / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        cv2.imwrite(str(out / "images" / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(f"rendered {len(names)} views in {time.time() - t0:.1f} s")
-    write_gt(poses, names, OUT / "gt")
-    gt = pycolmap.Reconstruction(OUT / "gt")
+    write_gt(poses, names, out / "gt")
+    gt = pycolmap.Reconstruction(out / "gt")
     for (R, C), im in zip(poses, sorted(gt.images.values(), key=lambda im: im.name)):
         assert np.allclose(im.cam_from_world().rotation.matrix(), R, atol=1e-9)
         assert np.allclose(im.projection_center(), C, atol=1e-9)
     pycolmap.set_random_seed(SEED)
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # silence COLMAP's INFO log
-    rec = run_sfm()
+    rec = run_sfm(out)
     report(rec, gt)
-    assert rec.num_reg_images() == len(names), "SfM did not register all images"
+    assert rec.num_reg_images() >= min_registered * len(names), "SfM did not register enough images"
     print(f"total {time.time() - t0:.1f} s")
 
 

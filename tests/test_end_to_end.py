@@ -61,6 +61,11 @@ def test_report_is_complete(default_refine: dict):
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
     assert report["alignment_to_input"]["scale"] > 0
+    held, joint = report["stages"]["heldout"], report["stages"]["joint_stage"]
+    assert held["pairs"] > 5 and held["matches"] > 500
+    assert joint["decided_by"] == "heldout"
+    assert joint["kept"] == (held["sampson_px"]["joint"] < held["sampson_px"]["start"])
+    assert held["sampson_px"]["start"] < held["sampson_px"]["input"]  # the feature stage undid the perturbation
 
 
 def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):

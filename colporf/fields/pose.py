@@ -30,7 +30,10 @@ class InitialPoseResidual(nn.Module):
 
     def forward(self) -> tuple[Tensor, Tensor]:
         """Refined camera-to-world rotations [N x 3 x 3] and centres [N x 3] of all frames."""
-        d = self.residual()
+        return self.compose(self.residual())
+
+    def compose(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        """The poses of residual ``d`` [N x 6] (additive: an average of residuals is a pose)."""
         return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
 
 

@@ -12,15 +12,19 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..config import FieldConfig
-from .encodings import DenseGrid, Fourier
+from .encodings import DenseGrid, Fourier, TriPlane
 
 
 class GridSDF(nn.Module):
-    """sdf(y) = |y| - r + head(grid(y/2), y): a sphere plus a learned residual."""
+    """sdf(y) = |y| - r + head(grid(y/2), y): a sphere plus a learned residual, on dense grids
+    or tri-planes (``conf.kind``)."""
 
     def __init__(self, conf: FieldConfig):
         super().__init__()
-        self.grid = DenseGrid(conf.resolutions, conf.channels, conf.coarse_to_fine)
+        if conf.kind == "triplane":
+            self.grid = TriPlane(conf.plane_resolutions, conf.plane_channels, conf.coarse_to_fine)
+        else:
+            self.grid = DenseGrid(conf.resolutions, conf.channels, conf.coarse_to_fine)
         self.head = nn.Sequential(
             nn.Linear(self.grid.out_dim + 3, conf.hidden), nn.Softplus(beta=100),
             nn.Linear(conf.hidden, 1 + conf.geo_features),
@@ -118,7 +122,7 @@ class SceneField(nn.Module):
 
     def __init__(self, conf: FieldConfig):
         super().__init__()
-        if conf.kind == "grid":
+        if conf.kind in ("grid", "triplane"):
             self.sdf = GridSDF(conf)
             self.colour = ColourHead(conf.geo_features, conf.hidden, 2)
         else:

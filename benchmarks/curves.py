@@ -1,0 +1,178 @@
+#!/usr/bin/env python
+"""What the joint stage delivers over the feature stage (issue 9): pose and intrinsics error against
+iteration, per field capacity and seed, on scenes with exact or calibrated ground truth.
+
+    python benchmarks/curves.py --scenes plain,dtu --fields grid,triplane --seeds 0,1,2 --iters 2000
+
+Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py: little texture, white
+background, thin rods; SfM is the limit; built into --work if missing), ``dtu`` (DTU scan65, protocol U:
+the SfM model and calibration as benchmarks/dtu.py caches them in /tmp/colporf-dtu65; run dtu.py once
+first). Fields: ``grid`` (dense 32-64-128^3, the default), ``triplane`` (64-512^2 tri-planes), ``mlp``
+(the paper's NeuS MLP; slow). Each run is a full ``colporf refine`` (default settings otherwise); the
+feature stage, which does not depend on the seed or the field, runs once per scene and is reused.
+
+Per run it records the trajectory (benchmarks/trajectory.py; the last point is the iterate-averaged
+result), the held-out gate's measures and decision, and whether that decision was right: the gate is
+right when it keeps the joint stage exactly when the joint result has the lower true rotation error.
+Prints a table, writes --work/curves.json and --work/curves.png.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import colporf  # noqa: F401  first: it loads the system zlib before pycolmap (see colporf/__init__.py)
+import click
+import numpy as np
+import pycolmap
+
+import colporf.refine as cref
+from colporf.config import confs
+from colporf.features import FeatureResult
+from trajectory import refine_logged
+
+ROOT = Path(__file__).resolve().parents[1]
+DTU_WORK = Path("/tmp/colporf-dtu65")
+DTU_IMAGES = ROOT.parent / "shared" / "data" / "dtu_scan65" / "images"
+
+
+def scene_paths(name: str, work: Path) -> tuple[Path, Path, Path, Path]:
+    """(sparse, images, database, ground truth) of a benchmark scene."""
+    if name == "bundled":
+        s = ROOT / "examples" / "scene"
+        return s / "sparse" / "0", s / "images", s / "database.db", s / "gt"
+    if name == "plain":
+        s = work / "plain_scene"
+        if not (s / "sparse" / "0").is_dir():
+            subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plain_scene.py"), str(s)], check=True)
+        return s / "sparse" / "0", s / "images", s / "database.db", s / "gt"
+    if name == "dtu":
+        if not (DTU_WORK / "gt").is_dir():
+            raise click.ClickException(f"{DTU_WORK} has no DTU cache: run benchmarks/dtu.py --rows none first")
+        return DTU_WORK / "sparse" / "0", DTU_IMAGES, DTU_WORK / "database.db", DTU_WORK / "gt"
+    raise click.BadParameter(f"unknown scene {name!r}", param_hint="--scenes")
+
+
+class FeatureCache:
+    """Runs colporf's feature stage once per scene and hands out copies (it is deterministic and
+    independent of the seed and the field)."""
+
+    def __init__(self, work: Path):
+        self.work, self.saved, self.scene = work, {}, ""
+        self.original = cref.feature_stage
+
+    def __call__(self, ws, conf, ev_in, stages, log, show_progress):
+        if self.scene not in self.saved:
+            feat, start, ev = self.original(ws, conf, ev_in, stages, log, show_progress)
+            db = self.work / f"{self.scene}_features.db"
+            shutil.copyfile(feat.database, db)
+            self.saved[self.scene] = (FeatureResult(feat.rec, db, feat.groups, feat.log), start, ev,
+                                      {k: v for k, v in stages.items() if k != "input"})
+        feat, start, ev, st = self.saved[self.scene]
+        stages.update(copy.deepcopy(st))
+        return (FeatureResult(pycolmap.Reconstruction(feat.rec), feat.database, feat.groups, feat.log),
+                pycolmap.Reconstruction(start), ev)
+
+
+def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache) -> dict:
+    sparse, images, database, gt_dir = scene_paths(scene, work)
+    conf = confs["default"]()
+    conf.field.kind, conf.seed, conf.iters, conf.log_every = field, seed, iters, max(iters // 20, 1)
+    conf.features.threads = 1
+    cache.scene = scene
+    out = work / "runs" / f"{scene}_{field}_s{seed}_it{iters}"
+    traj, report, wall = refine_logged(conf, sparse, images, out, database, pycolmap.Reconstruction(str(gt_dir)),
+                                       show_progress=False)
+    feature, joint = traj[0], traj[-1]
+    st = report["stages"]
+    kept = st["joint_stage"]["kept"]
+    return {"scene": scene, "field": field, "seed": seed, "iters": iters, "wall_s": wall,
+            "ms_per_iter": report["timings_s"]["per_iteration_ms"], "trajectory": traj,
+            "feature_deg": feature["rotation_deg"], "joint_deg": joint["rotation_deg"],
+            "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st.get("heldout"), "kept": kept,
+            "decided_by": st["joint_stage"].get("decided_by"),
+            "gate_right": kept == (joint["rotation_deg"] < feature["rotation_deg"]),
+            "final_losses": report["final_losses"], "inv_s": report["loss_history"][-1]["inv_s"]}
+
+
+def plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = sorted({r["scene"] for r in records})
+    fig, axes = plt.subplots(3, len(scenes), figsize=(5 * len(scenes), 10), squeeze=False)
+    colours = {"grid": "tab:blue", "triplane": "tab:orange", "mlp": "tab:green"}
+    for col, scene in enumerate(scenes):
+        for r in (r for r in records if r["scene"] == scene):
+            t = [p for p in r["trajectory"] if not p.get("averaged")]
+            it = [p["iteration"] for p in t]
+            for row, key in enumerate(("rotation_deg", "focal_rel", "pp_px")):
+                axes[row, col].plot(it, [p[key] for p in t], color=colours.get(r["field"], "k"), lw=1,
+                                    label=f"{r['field']} seed {r['seed']}")
+                axes[row, col].scatter([it[-1]], [r["trajectory"][-1][key]], color=colours.get(r["field"], "k"), s=12)
+        axes[0, col].set_title(f"{scene}: mean rotation error (deg)")
+        axes[1, col].set_title("mean relative focal error")
+        axes[2, col].set_title("mean principal point error (px)")
+        axes[2, col].set_xlabel("joint iteration (dots: iterate-averaged result)")
+        axes[0, col].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+@click.command()
+@click.option("--scenes", default="plain,dtu", show_default=True)
+@click.option("--fields", default="grid,triplane", show_default=True)
+@click.option("--seeds", default="0,1,2", show_default=True)
+@click.option("--iters", type=int, default=2000, show_default=True)
+@click.option("--threads", type=int, default=2, show_default=True)
+@click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-curves"), show_default=True)
+def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: Path) -> None:
+    import torch
+    from colporf.cli import setup_logging
+
+    setup_logging(quiet=True, verbose=False)
+    torch.set_num_threads(threads)
+    work.mkdir(parents=True, exist_ok=True)
+    cache = FeatureCache(work)
+    cref.feature_stage = cache
+    results_path = work / "curves.json"
+    records = json.loads(results_path.read_text()) if results_path.is_file() else []
+    done = {(r["scene"], r["field"], r["seed"], r["iters"]) for r in records}
+    for seed in map(int, seeds.split(",")):  # seeds outermost: a cut-short run still covers every scene and field
+        for scene in scenes.split(","):
+            for field in fields.split(","):
+                if (scene, field, seed, iters) in done:
+                    continue
+                t0 = time.perf_counter()
+                r = run(scene, field, seed, iters, work, cache)
+                records.append(r)
+                results_path.write_text(json.dumps(records, indent=1))  # after every run: resumable
+                click.echo(f"{scene:8s} {field:9s} seed {seed}: feature {r['feature_deg']:.4f} -> joint "
+                           f"{r['joint_deg']:.4f} deg (last iterate {r['last_iterate_deg']:.4f}); gate "
+                           f"{'kept' if r['kept'] else 'not kept'} ({'right' if r['gate_right'] else 'WRONG'}); "
+                           f"{r['ms_per_iter']:.0f} ms/iter, {time.perf_counter() - t0:.0f} s")
+    click.echo(f"\n{'scene':8s} {'field':9s} {'iters':>5s} {'feature deg':>11s} {'joint deg (seeds)':>30s} "
+               f"{'change':>7s} {'gate right':>10s}")
+    for scene in sorted({r["scene"] for r in records}):
+        for field in sorted({r["field"] for r in records if r["scene"] == scene}):
+            rs = [r for r in records if r["scene"] == scene and r["field"] == field and r["iters"] == iters]
+            if not rs:
+                continue
+            fd, jd = rs[0]["feature_deg"], [r["joint_deg"] for r in rs]
+            click.echo(f"{scene:8s} {field:9s} {iters:5d} {fd:11.4f} {' '.join(f'{d:.4f}' for d in jd):>30s} "
+                       f"{100 * (np.mean(jd) / fd - 1):+6.1f}% {sum(r['gate_right'] for r in rs)}/{len(rs):>8}")
+    right = [r["gate_right"] for r in records]
+    click.echo(f"gate right in {sum(right)}/{len(right)} runs")
+    plot(records, work / "curves.png")
+    click.echo(f"wrote {results_path} and {work / 'curves.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+#!/usr/bin/env python
+"""An exact-ground-truth scene where sparse SIFT is the limit (issue 9): the bundled scene's
+geometry plus three thin rods, with faint low-frequency texture on the objects and a plain white
+background, rendered by examples/make_scene.py's ray tracer, with COLMAP SfM run on it.
+
+    python benchmarks/plain_scene.py [OUT]      # default /tmp/colporf-plain
+
+Writes OUT/{images, gt, sparse/0, database.db} like examples/scene.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
+ms = importlib.util.module_from_spec(spec)
+sys.modules["make_scene"] = ms  # the render pool pickles its functions by module name
+spec.loader.exec_module(ms)
+
+RODS = [((-0.55, -0.45), 0.025, 0.9), ((0.65, 0.05), 0.02, 0.7), ((-0.1, 0.7), 0.03, 0.8)]  # xy, radius, height
+_trace_objects = ms.trace
+CONTRAST = 0.45
+
+
+def trace(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """make_scene's objects plus the thin rods (object index 3, the cylinder's tint)."""
+    t, n, idx = _trace_objects(o, d)
+    for xy, r, h in RODS:
+        tr, nr = ms.hit_cylinder(o, d, np.array(xy), r, h)
+        closer = tr < t
+        t, n, idx = np.where(closer, tr, t), np.where(closer[:, None], nr, n), np.where(closer, 3, idx)
+    return t, n, idx
+
+
+class FaintTexture:
+    """Low-contrast, low-frequency solid texture: a few sinusoids, +-CONTRAST around a light grey."""
+
+    def __init__(self, rng: np.random.Generator, n: int = 16, kmin: float = 4.0, kmax: float = 60.0):
+        self.base = ms.SolidTexture(rng, n=n, kmin=kmin, kmax=kmax)
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        return 0.75 + CONTRAST * (self.base(p) - 0.5) / 0.45
+
+
+def white(p: np.ndarray) -> np.ndarray:
+    return np.full((len(p), 3), 1.0 / 0.9)  # make_scene scales the background by 0.9
+
+
+def textures(rng: np.random.Generator) -> tuple:
+    return FaintTexture(rng), white
+
+
+@click.command()
+@click.argument("out", type=click.Path(path_type=Path), default=Path("/tmp/colporf-plain"))
+def main(out: Path) -> None:
+    ms.trace = trace
+    ms.W, ms.H, ms.S = 640, 480, 2  # twice the bundled scene's size: at 320 x 240 SfM cannot register it
+    ms.FX = ms.FY = 600.0
+    ms.CX, ms.CY = ms.W / 2 + 3.0, ms.H / 2 - 2.0
+    ms.K = np.array([[ms.FX, 0, ms.CX], [0, ms.FY, ms.CY], [0, 0, 1.0]])
+    ms.main(out, textures, min_registered=0.75)
+
+
+if __name__ == "__main__":
+    main()

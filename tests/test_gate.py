@@ -1,0 +1,42 @@
+"""The held-out pairs: a fixed split that cuts no image off, kept out of the workspace database,
+and a Sampson measure on them that ranks camera sets by their pose error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pycolmap
+
+from colporf.colmap_io import read_matches, read_model
+from colporf.evaluate import perturb
+from colporf.evidence import heldout_error
+from colporf.workspace import build_workspace, split_heldout
+
+from conftest import BUNDLED
+
+
+def test_split_is_fixed_and_leaves_every_image_its_pairs():
+    names = {i: f"{i:03d}.png" for i in range(12)}
+    pairs = [(a, b) for a in range(12) for b in range(a + 1, 12) if b - a <= 3]
+    held = split_heldout(pairs, names, 0.25, min_pairs=3)
+    assert held == split_heldout(list(reversed(pairs)), names, 0.25, min_pairs=3)  # order-free
+    assert 0 < len(held) <= 0.25 * len(pairs)
+    for i in names:
+        assert sum(i in p for p in pairs if p not in held) >= 3
+    assert split_heldout(pairs, names, 0.0) == set()
+
+
+def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
+    rec = read_model(BUNDLED / "sparse" / "0")
+    full = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "full")
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
+    held = {(p.image_id1, p.image_id2) for p in ws.heldout}
+    assert len(held) == int(0.1 * len(full.pairs)) and not full.heldout
+    in_db = set(read_matches(ws.database, sorted(ws.names)).pairs)
+    assert in_db and not {frozenset(p) for p in in_db} & {frozenset(p) for p in held}
+    assert len(in_db) + len(held) == len(full.pairs)
+    err = heldout_error({"sfm": ws.rec, **{f"{d}": perturb(pycolmap.Reconstruction(ws.rec), d, 0.0, 0)
+                                           for d in (0.05, 0.2, 1.0)}}, ws.heldout)
+    print(err)
+    assert err["sfm"] < 0.3  # px: the SfM poses (its own BA used these matches)
+    assert err["sfm"] < err["0.05"] < err["0.2"] < err["1.0"]
