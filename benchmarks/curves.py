@@ -80,7 +80,18 @@ class FeatureCache:
                 pycolmap.Reconstruction(start), ev)
 
 
-def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache) -> dict:
+class HeldOutLog:
+    """Keeps the held-out distances the joint-stage gate computed, so gate rules can be compared offline."""
+
+    def __init__(self):
+        self.original, self.last = cref.heldout_distances, {}
+
+    def __call__(self, recs, heldout):
+        self.last = self.original(recs, heldout)
+        return self.last
+
+
+def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache, held: HeldOutLog) -> dict:
     sparse, images, database, gt_dir = scene_paths(scene, work)
     conf = confs["default"]()
     conf.field.kind, conf.seed, conf.iters, conf.log_every = field, seed, iters, max(iters // 20, 1)
@@ -96,6 +107,7 @@ def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: Featur
             "ms_per_iter": report["timings_s"]["per_iteration_ms"], "trajectory": traj,
             "feature_deg": feature["rotation_deg"], "joint_deg": joint["rotation_deg"],
             "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st.get("heldout"), "kept": kept,
+            "heldout_px": {k: v.tolist() for k, v in held.last.items()},
             "decided_by": st["joint_stage"].get("decided_by"),
             "gate_right": kept == (joint["rotation_deg"] < feature["rotation_deg"]),
             "final_losses": report["final_losses"], "inv_s": report["loss_history"][-1]["inv_s"]}
@@ -140,8 +152,8 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
     setup_logging(quiet=True, verbose=False)
     torch.set_num_threads(threads)
     work.mkdir(parents=True, exist_ok=True)
-    cache = FeatureCache(work)
-    cref.feature_stage = cache
+    cache, held = FeatureCache(work), HeldOutLog()
+    cref.feature_stage, cref.heldout_distances = cache, held
     results_path = work / "curves.json"
     records = json.loads(results_path.read_text()) if results_path.is_file() else []
     done = {(r["scene"], r["field"], r["seed"], r["iters"]) for r in records}
@@ -151,7 +163,7 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
                 if (scene, field, seed, iters) in done:
                     continue
                 t0 = time.perf_counter()
-                r = run(scene, field, seed, iters, work, cache)
+                r = run(scene, field, seed, iters, work, cache, held)
                 records.append(r)
                 results_path.write_text(json.dumps(records, indent=1))  # after every run: resumable
                 click.echo(f"{scene:8s} {field:9s} seed {seed}: feature {r['feature_deg']:.4f} -> joint "

@@ -1,12 +1,14 @@
 #!/usr/bin/env python
-"""Speed (issue 4): per-iteration cost of the default field against the paper-faithful one on the
-same machine, time to the accuracy bar, peak memory.
+"""Speed (issues 4, 9): per-iteration cost of the default field against the tri-plane field and the
+paper-faithful one on the same machine, time to the accuracy bar, peak memory.
 
     python benchmarks/speed.py                  # bundled scene, CPU or CUDA (auto)
     python benchmarks/speed.py --quick          # fewer timed iterations, paper preset stopped early
 
 1. Cost: full training iterations (rays, render, losses, backward, Adam) after a warm-up, all grid
-   levels on (the most expensive phase), for the ``default`` and ``paper`` presets.
+   levels on (the most expensive phase), for the ``default`` preset (dense grids to 128^3), the
+   default with ``field.kind=triplane`` (tri-planes to 512^2) and the ``paper`` preset, at equal
+   rays and samples.
 2. Time to the bar on the bundled scene from the 1 deg / 1 % perturbation the tests use:
    - the default command (feature stage + joint optimisation) to the issue's bar, 90 % less
      rotation error;
@@ -40,9 +42,21 @@ SCENE = Path(__file__).resolve().parents[1] / "examples" / "scene"
 PERTURB = (1.0, 0.01, 0)  # deg, fraction of the camera spread, seed: as tests/conftest.py
 
 
-def time_preset(name: str, scene, device: torch.device, iters: int, warmup: int) -> dict:
-    """ms per iteration of one preset's training step on ``scene``."""
-    conf = confs[name]()
+def field_variants() -> dict[str, RefineConfig]:
+    """The presets, and the default with the tri-plane field (4x the dense grid's finest resolution)."""
+    triplane = confs["default"]()
+    triplane.field.kind = "triplane"
+    return {"default": confs["default"](), "triplane": triplane, "paper": confs["paper"]()}
+
+
+def finest(conf: RefineConfig) -> str:
+    f = conf.field
+    return {"grid": f"{max(f.resolutions)}^3 grid", "triplane": f"{max(f.plane_resolutions)}^2 planes",
+            "mlp": "MLP"}[f.kind]
+
+
+def time_preset(name: str, conf: RefineConfig, scene, device: torch.device, iters: int, warmup: int) -> dict:
+    """ms per iteration of one configuration's training step on ``scene``."""
     model = PoRFModel(scene, conf).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, foreach=True)
     gen = torch.Generator(device=device).manual_seed(0)
@@ -67,7 +81,7 @@ def time_preset(name: str, scene, device: torch.device, iters: int, warmup: int)
         torch.cuda.synchronize()
     ms = 1000 * (time.perf_counter() - t0) / iters
     r = conf.render
-    out = {"preset": name, "ms_per_iter": ms, "iters_per_s": 1000 / ms, "rays": r.rays,
+    out = {"preset": name, "field": finest(conf), "ms_per_iter": ms, "iters_per_s": 1000 / ms, "rays": r.rays,
            "samples": f"{r.samples}+{r.importance}+{r.samples_outside}"}
     if device.type == "cuda":
         out["peak_cuda_gib"] = torch.cuda.max_memory_allocated() / 2**30
@@ -91,10 +105,15 @@ def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, 
               help="Budget of the paper preset's time-to-bar run.")
 @click.option("--quick", is_flag=True, help="--iters 5 --warmup 1 --paper-iters 60.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str) -> None:
+@click.option("--cost-only", is_flag=True, help="Only the per-iteration cost (no time-to-bar runs).")
+@click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads (default: torch's).")
+def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, cost_only: bool,
+         threads: int | None) -> None:
     from colporf.cli import setup_logging
 
     setup_logging(quiet=True, verbose=False)
+    if threads:
+        torch.set_num_threads(threads)
     if quick:
         iters, warmup, paper_iters = 5, 1, 60
     dev = pick_device(device)
@@ -102,16 +121,20 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str) ->
     try:
         rec = read_model(SCENE / "sparse" / "0")
         scene = load_scene(rec, SCENE / "images", SCENE / "database.db", work / "ws", RefineConfig()).to(dev)
-        rows = [time_preset(name, scene, dev, iters, warmup) for name in ("default", "paper")]
+        rows = [time_preset(name, conf, scene, dev, iters, warmup) for name, conf in field_variants().items()]
         click.echo(f"device {dev} ({torch.cuda.get_device_name() if dev.type == 'cuda' else 'CPU'}), torch threads "
                    f"{torch.get_num_threads()}, bundled scene ({scene.num_images} images), {iters} timed iterations "
                    f"after {warmup} warm-up")
         for r in rows:
             extra = f", peak CUDA {r['peak_cuda_gib']:.2f} GiB" if "peak_cuda_gib" in r else ""
-            click.echo(f"{r['preset']:>8s}: {r['ms_per_iter']:8.1f} ms/iter  {r['iters_per_s']:6.2f} it/s  "
-                       f"({r['rays']} rays x {r['samples']} samples){extra}")
-        click.echo(f"paper / default per-iteration cost: {rows[1]['ms_per_iter'] / rows[0]['ms_per_iter']:.1f}x")
+            click.echo(f"{r['preset']:>8s} ({r['field']:>14s}): {r['ms_per_iter']:8.1f} ms/iter  "
+                       f"{r['iters_per_s']:6.2f} it/s  ({r['rays']} rays x {r['samples']} samples){extra}")
+        by = {r["preset"]: r["ms_per_iter"] for r in rows}
+        click.echo(f"per-iteration cost: triplane / default {by['triplane'] / by['default']:.2f}x at 4x the finest "
+                   f"resolution; paper / default {by['paper'] / by['default']:.1f}x")
 
+        if cost_only:
+            return
         proj = work / "project"
         shutil.copytree(SCENE, proj, ignore=shutil.ignore_patterns("gt"))
         perturb(read_model(proj / "sparse" / "0"), *PERTURB).write_binary(str(proj / "sparse" / "0"))

@@ -12,8 +12,9 @@ pixels (the input was fitted to them by the user's SfM, which favours it).
 
 That check cannot tell the feature stage from the joint stage (both are near the same optimum
 and both saw these matches, one through its BA tracks, the other through the epipolar term), so
-the choice between them is made on pairs that no stage saw (``Workspace.heldout``): the mean
-Sampson distance of their matches under each stage's poses and cameras (:func:`heldout_error`).
+the choice between them is made on pairs that no stage saw (``Workspace.heldout``): the Sampson
+distances of their matches under each stage's poses and cameras (:func:`heldout_distances`),
+compared match by match (:func:`significantly_lower`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from .writer import triangulate
 
 HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
 # wrong matches a verified pair still holds weigh the same under every candidate
+HELDOUT_Z = 2.0  # standard errors by which the held-out distances must drop for the joint stage to be kept
 OBSERVATION_NOISE = 0.001  # relative loss of observations below which two camera sets count as equal
 
 
@@ -72,14 +74,24 @@ def _sampson_px(rec: pycolmap.Reconstruction, pair: HeldOutPair) -> tuple[np.nda
     return np.sqrt(num / np.maximum(den, 1e-300)) * focal, ok1 & ok2
 
 
-def heldout_error(recs: dict[str, pycolmap.Reconstruction], heldout: list[HeldOutPair]) -> dict[str, float]:
-    """Mean capped Sampson distance (px) of the held-out matches under each model in ``recs``, on
-    the matches that every model unprojects (all candidates are scored on the same set)."""
+def heldout_distances(recs: dict[str, pycolmap.Reconstruction],
+                      heldout: list[HeldOutPair]) -> dict[str, np.ndarray]:
+    """Capped Sampson distances (px) of the held-out matches under each model in ``recs``, on the
+    matches that every model unprojects (all candidates are scored on the same matches, in the
+    same order, so they can be compared match by match)."""
     per_model: dict[str, list[np.ndarray]] = {k: [] for k in recs}
     for pair in heldout:
         dists = {k: _sampson_px(rec, pair) for k, rec in recs.items()}
         ok = np.logical_and.reduce([v[1] for v in dists.values()])
         for k, (d, _) in dists.items():
             per_model[k].append(np.minimum(d[ok], HELDOUT_CAP))
-    return {k: float(np.concatenate(v).mean()) if v and sum(map(len, v)) else float("nan")
-            for k, v in per_model.items()}
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in per_model.items()}
+
+
+def significantly_lower(new: np.ndarray, old: np.ndarray, z: float = HELDOUT_Z) -> bool:
+    """Whether distances ``new`` are lower than ``old`` (paired, the same matches) by more than
+    ``z`` standard errors of the mean difference: a tie keeps the simpler result."""
+    diff = new - old
+    if len(diff) < 2:
+        return False
+    return bool(diff.mean() < -z * diff.std(ddof=1) / np.sqrt(len(diff)))

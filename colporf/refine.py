@@ -27,7 +27,7 @@ from . import ColporfError, logger
 from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig
-from .evidence import Evidence, evidence, heldout_error
+from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
@@ -89,20 +89,20 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
 
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
                ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
-    """Keep the joint stage's cameras only if the held-out pairs' matches agree better with them
-    than with the cameras it started from; without held-out pairs, only if the user's matches
-    are not worse (:func:`gate`). Both measures go into ``stages``."""
-    err = heldout_error({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
-    stages["heldout"] = {"pairs": len(ws.heldout), "matches": int(sum(len(p.uv1) for p in ws.heldout)),
-                         "sampson_px": err}
-    if not (np.isfinite(err["joint"]) and np.isfinite(err["start"])):
+    """Keep the joint stage's cameras only if the held-out pairs' matches agree significantly
+    better with them than with the cameras it started from; without held-out matches, only if the
+    user's matches are not worse (:func:`gate`). Both measures go into ``stages``."""
+    d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
+    stages["heldout"] = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
+                         "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    if len(d["joint"]) < 2:
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
         stages["joint_stage"]["decided_by"] = "evidence"
         return kept
-    kept = bool(err["joint"] < err["start"])
+    kept = significantly_lower(d["joint"], d["start"])
     stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout"}
     logger.info("held-out matches: %.4f px with the joint stage's cameras, %.4f px with its start: %s",
-                err["joint"], err["start"], "kept" if kept else "not kept")
+                d["joint"].mean(), d["start"].mean(), "kept" if kept else "not kept (not significantly lower)")
     return kept
 
 

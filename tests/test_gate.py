@@ -1,15 +1,17 @@
 """The held-out pairs: a fixed split that cuts no image off, kept out of the workspace database,
-and a Sampson measure on them that ranks camera sets by their pose error."""
+and a Sampson measure on them that ranks camera sets by their pose error and does not call a tie
+a gain."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from colporf.colmap_io import read_matches, read_model
 from colporf.evaluate import perturb
-from colporf.evidence import heldout_error
+from colporf.evidence import heldout_distances, significantly_lower
 from colporf.workspace import build_workspace, split_heldout
 
 from conftest import BUNDLED
@@ -35,8 +37,14 @@ def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
     in_db = set(read_matches(ws.database, sorted(ws.names)).pairs)
     assert in_db and not {frozenset(p) for p in in_db} & {frozenset(p) for p in held}
     assert len(in_db) + len(held) == len(full.pairs)
-    err = heldout_error({"sfm": ws.rec, **{f"{d}": perturb(pycolmap.Reconstruction(ws.rec), d, 0.0, 0)
-                                           for d in (0.05, 0.2, 1.0)}}, ws.heldout)
+    dist = heldout_distances({"sfm": ws.rec, **{f"{d}": perturb(pycolmap.Reconstruction(ws.rec), d, 0.0, 0)
+                                                for d in (0.02, 0.05, 0.2, 1.0)}}, ws.heldout)
+    assert len({len(v) for v in dist.values()}) == 1  # the same matches for every candidate
+    err = {k: float(v.mean()) for k, v in dist.items()}
     print(err)
     assert err["sfm"] < 0.3  # px: the SfM poses (its own BA used these matches)
-    assert err["sfm"] < err["0.05"] < err["0.2"] < err["1.0"]
+    assert err["sfm"] < err["0.02"] < err["0.05"] < err["0.2"] < err["1.0"]
+    assert significantly_lower(dist["sfm"], dist["0.05"]) and significantly_lower(dist["0.05"], dist["1.0"])
+    assert not significantly_lower(dist["1.0"], dist["sfm"])
+    noise = np.random.default_rng(0).normal(0.0, 0.05, len(dist["sfm"]))
+    assert not significantly_lower(dist["sfm"] + noise, dist["sfm"])  # a tie is not a gain
