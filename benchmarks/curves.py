@@ -34,6 +34,7 @@ import pycolmap
 
 import colporf.refine as cref
 from colporf.config import confs
+from colporf.evidence import significantly_lower
 from colporf.features import FeatureResult
 from trajectory import refine_logged
 
@@ -180,8 +181,16 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
             fd, jd = rs[0]["feature_deg"], [r["joint_deg"] for r in rs]
             click.echo(f"{scene:8s} {field:9s} {iters:5d} {fd:11.4f} {' '.join(f'{d:.4f}' for d in jd):>30s} "
                        f"{100 * (np.mean(jd) / fd - 1):+6.1f}% {sum(r['gate_right'] for r in rs)}/{len(rs):>8}")
-    right = [r["gate_right"] for r in records]
-    click.echo(f"gate right in {sum(right)}/{len(right)} runs")
+    for r in records:  # the gate's decision under the current rule, where the distances were kept
+        if r.get("heldout_px"):
+            start, joint = (np.asarray(r["heldout_px"][k]) for k in ("start", "joint"))
+            r["kept"] = not significantly_lower(start, joint)
+            r["gate_right"] = r["kept"] == (r["joint_deg"] < r["feature_deg"])
+    right = [r["gate_right"] for r in records if r.get("heldout_px")]
+    matters = [r["gate_right"] for r in records if r.get("heldout_px")
+               and abs(r["joint_deg"] - r["feature_deg"]) > 0.005]
+    click.echo(f"gate (current rule) right in {sum(right)}/{len(right)} runs; in {sum(matters)}/{len(matters)} "
+               f"of those where the two differ by more than 0.005 deg")
     plot(records, work / "curves.png")
     click.echo(f"wrote {results_path} and {work / 'curves.png'}")
 

@@ -31,7 +31,7 @@ from .writer import triangulate
 
 HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
 # wrong matches a verified pair still holds weigh the same under every candidate
-HELDOUT_Z = 2.0  # standard errors by which the held-out distances must drop for the joint stage to be kept
+HELDOUT_Z = 2.0  # standard errors of the paired difference that make held-out distances significantly lower
 OBSERVATION_NOISE = 0.001  # relative loss of observations below which two camera sets count as equal
 
 
@@ -90,7 +90,7 @@ def heldout_distances(recs: dict[str, pycolmap.Reconstruction],
 
 def significantly_lower(new: np.ndarray, old: np.ndarray, z: float = HELDOUT_Z) -> bool:
     """Whether distances ``new`` are lower than ``old`` (paired, the same matches) by more than
-    ``z`` standard errors of the mean difference: a tie keeps the simpler result."""
+    ``z`` standard errors of the mean difference (a tie is not a difference)."""
     diff = new - old
     if len(diff) < 2:
         return False

@@ -89,9 +89,11 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
 
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
                ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
-    """Keep the joint stage's cameras only if the held-out pairs' matches agree significantly
-    better with them than with the cameras it started from; without held-out matches, only if the
-    user's matches are not worse (:func:`gate`). Both measures go into ``stages``."""
+    """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
+    better with the cameras it started from; without held-out matches, only if the user's matches
+    are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
+    with the iterate average it ended at or below its start in 6 of 7 benchmark runs with ground
+    truth, and a difference the held-out matches cannot see is one that does not matter to them."""
     d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
     stages["heldout"] = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
                          "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
@@ -99,10 +101,10 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
         stages["joint_stage"]["decided_by"] = "evidence"
         return kept
-    kept = significantly_lower(d["joint"], d["start"])
+    kept = not significantly_lower(d["start"], d["joint"])
     stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout"}
     logger.info("held-out matches: %.4f px with the joint stage's cameras, %.4f px with its start: %s",
-                d["joint"].mean(), d["start"].mean(), "kept" if kept else "not kept (not significantly lower)")
+                d["joint"].mean(), d["start"].mean(), "kept" if kept else "not kept (significantly higher)")
     return kept
 
 

@@ -64,7 +64,7 @@ def test_report_is_complete(default_refine: dict):
     held, joint = report["stages"]["heldout"], report["stages"]["joint_stage"]
     assert held["pairs"] > 5 and held["matches"] > 500
     assert joint["decided_by"] == "heldout"
-    assert not joint["kept"] or held["sampson_px"]["joint"] < held["sampson_px"]["start"]
+    assert joint["kept"] or held["sampson_px"]["joint"] > held["sampson_px"]["start"]  # dropped only if worse
     assert held["sampson_px"]["start"] < held["sampson_px"]["input"]  # the feature stage undid the perturbation
 
 
