@@ -107,7 +107,7 @@ def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: Featur
     return {"scene": scene, "field": field, "seed": seed, "iters": iters, "wall_s": wall,
             "ms_per_iter": report["timings_s"]["per_iteration_ms"], "trajectory": traj,
             "feature_deg": feature["rotation_deg"], "joint_deg": joint["rotation_deg"],
-            "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st.get("heldout"), "kept": kept,
+            "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st["joint_stage"].get("heldout"), "kept": kept,
             "heldout_px": {k: v.tolist() for k, v in held.last.items()},
             "decided_by": st["joint_stage"].get("decided_by"),
             "gate_right": kept == (joint["rotation_deg"] < feature["rotation_deg"]),
@@ -159,7 +159,7 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
     records = json.loads(results_path.read_text()) if results_path.is_file() else []
     done = {(r["scene"], r["field"], r["seed"], r["iters"]) for r in records}
     for seed in map(int, seeds.split(",")):  # seeds outermost: a cut-short run still covers every scene and field
-        for scene in scenes.split(","):
+        for scene in [s for s in scenes.split(",") if s]:  # --scenes "": only the table of stored runs
             for field in fields.split(","):
                 if (scene, field, seed, iters) in done:
                     continue
@@ -186,6 +186,16 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
             start, joint = (np.asarray(r["heldout_px"][k]) for k in ("start", "joint"))
             r["kept"] = not significantly_lower(start, joint)
             r["gate_right"] = r["kept"] == (r["joint_deg"] < r["feature_deg"])
+    click.echo(f"\n{'scene':8s} {'field':9s} seed {'feature':>8s} {'joint':>8s} {'last it':>8s} {'focal %':>13s} "
+               f"{'pp px':>13s} {'inv_s':>6s} {'colour':>6s} {'held-out px start/joint':>24s} kept right")
+    for r in records:
+        a, b = r["trajectory"][0], r["trajectory"][-1]
+        ho = r["heldout"]["sampson_px"]
+        click.echo(f"{r['scene']:8s} {r['field']:9s} {r['seed']:4d} {r['feature_deg']:8.4f} {r['joint_deg']:8.4f} "
+                   f"{r['last_iterate_deg']:8.4f} {100 * a['focal_rel']:6.3f}>{100 * b['focal_rel']:6.3f} "
+                   f"{a['pp_px']:6.2f}>{b['pp_px']:6.2f} {r['inv_s']:6.1f} {r['final_losses']['colour']:6.3f} "
+                   f"{ho['start']:11.4f}/{ho['joint']:.4f} {'yes' if r['kept'] else 'no':>4s} "
+                   f"{'-' if not r.get('heldout_px') else 'yes' if r['gate_right'] else 'NO':>5s}")
     right = [r["gate_right"] for r in records if r.get("heldout_px")]
     matters = [r["gate_right"] for r in records if r.get("heldout_px")
                and abs(r["joint_deg"] - r["feature_deg"]) > 0.005]

@@ -1,4 +1,4 @@
-"""Command line: ``colporf refine`` and ``colporf evaluate``. Options -> config -> library call."""
+"""Command line: ``colporf refine``, ``colporf evaluate`` and ``colporf mesh``. Options -> config -> library call."""
 
 from __future__ import annotations
 
@@ -120,3 +120,23 @@ def evaluate(model: Path, reference: Path, as_json: bool) -> None:
                    f"centre mean {c['mean']:.6g} / median {c['median']:.6g}")
 
     run_guarded(job, verbose=False)
+
+
+@main.command()
+@click.argument("out_dir", type=PathArg)
+@click.option("--resolution", type=click.IntRange(min=16, max=1024), default=256, show_default=True,
+              help="Grid points per axis over the unit sphere's cube (memory and time grow with its cube).")
+@click.option("-q", "--quiet", is_flag=True, help="Warnings only.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
+def mesh(out_dir: Path, resolution: int, quiet: bool, verbose: bool) -> None:
+    """Extract the surface of a refine's field (OUT_DIR/field.pt) as OUT_DIR/mesh.ply + mesh.png."""
+    setup_logging(quiet, verbose)
+
+    def job() -> None:
+        from .mesh import write_mesh  # torch/open3d import only once the arguments are fine
+
+        res = write_mesh(out_dir, resolution)
+        click.echo(f"colporf: mesh written to {res.ply} ({res.vertices} vertices, {res.triangles} triangles; "
+                   f"preview: {res.png}) in {res.seconds:.1f} s")
+
+    run_guarded(job, verbose)

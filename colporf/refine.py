@@ -92,19 +92,21 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
     """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
     better with the cameras it started from; without held-out matches, only if the user's matches
     are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
-    with the iterate average it ended at or below its start in 6 of 7 benchmark runs with ground
-    truth, and a difference the held-out matches cannot see is one that does not matter to them."""
+    with the iterate average it ended at or below its start in 9 of 12 benchmark runs with ground
+    truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
+    matches cannot see is one that does not matter to them."""
     d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
-    stages["heldout"] = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
-                         "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    held = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
+            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
     if len(d["joint"]) < 2:
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
-        stages["joint_stage"]["decided_by"] = "evidence"
+        stages["joint_stage"].update(decided_by="evidence", heldout=held)
         return kept
     kept = not significantly_lower(d["start"], d["joint"])
-    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout"}
-    logger.info("held-out matches: %.4f px with the joint stage's cameras, %.4f px with its start: %s",
-                d["joint"].mean(), d["start"].mean(), "kept" if kept else "not kept (significantly higher)")
+    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held}
+    (logger.info if kept else logger.warning)(
+        "joint_stage %s: the held-out pairs' matches give %.4f px with its cameras, %.4f px with those it"
+        " started from", "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean())
     return kept
 
 

@@ -61,7 +61,8 @@ def test_report_is_complete(default_refine: dict):
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
     assert report["alignment_to_input"]["scale"] > 0
-    held, joint = report["stages"]["heldout"], report["stages"]["joint_stage"]
+    joint = report["stages"]["joint_stage"]
+    held = joint["heldout"]
     assert held["pairs"] > 5 and held["matches"] > 500
     assert joint["decided_by"] == "heldout"
     assert joint["kept"] or held["sampson_px"]["joint"] > held["sampson_px"]["start"]  # dropped only if worse

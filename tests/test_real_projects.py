@@ -54,7 +54,7 @@ def never_worse(report: dict) -> None:
 
 
 def test_a_stage_that_makes_things_worse_is_not_kept(tmp_path: Path):
-    """A joint stage pushed off course (pose learning rate x200) is caught on the database's matches:
+    """A joint stage pushed off course (pose learning rate x200) is caught on the held-out matches:
     the output keeps the poses it started from, and the report says why."""
     project = copy_project(tmp_path / "project")
     out = tmp_path / "out"
