@@ -106,8 +106,8 @@ class RefineConfig:
     iters: int = 500  # joint-optimisation iterations: ~2 min for 49 images at 800x600 on 2 CPU cores
     # (DTU scan65, row U: 0.188-0.192 deg; 1000 iterations gave 0.164-0.168 in 3.7 min)
     seed: int = 0
-    holdout: float = 0.1  # share of the verified pairs that no stage sees: the joint stage is kept only if
-    # their matches agree better with its cameras than with the feature stage's (0 = decide on all matches)
+    holdout: float = 0.1  # share of the verified pairs that no stage sees: the joint stage is dropped if their
+    # matches agree significantly better with the cameras it started from (0: decided on the other matches)
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations
     log_every: int = 25  # loss history period
