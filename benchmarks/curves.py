@@ -33,7 +33,7 @@ import numpy as np
 import pycolmap
 
 import colporf.refine as cref
-from colporf.config import confs
+from colporf.config import apply_overrides, confs
 from colporf.evidence import significantly_lower
 from colporf.features import FeatureResult
 from trajectory import refine_logged
@@ -92,19 +92,20 @@ class HeldOutLog:
         return self.last
 
 
-def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache, held: HeldOutLog) -> dict:
+def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache, held: HeldOutLog,
+        overrides: tuple[str, ...]) -> dict:
     sparse, images, database, gt_dir = scene_paths(scene, work)
-    conf = confs["default"]()
+    conf = apply_overrides(confs["default"](), list(overrides))
     conf.field.kind, conf.seed, conf.iters, conf.log_every = field, seed, iters, max(iters // 20, 1)
     conf.features.threads = 1
     cache.scene = scene
-    out = work / "runs" / f"{scene}_{field}_s{seed}_it{iters}"
+    out = work / "runs" / f"{scene}_{field}_s{seed}_it{iters}{'_' + '_'.join(overrides) if overrides else ''}"
     traj, report, wall = refine_logged(conf, sparse, images, out, database, pycolmap.Reconstruction(str(gt_dir)),
                                        show_progress=False)
     feature, joint = traj[0], traj[-1]
     st = report["stages"]
     kept = st["joint_stage"]["kept"]
-    return {"scene": scene, "field": field, "seed": seed, "iters": iters, "wall_s": wall,
+    return {"scene": scene, "field": field, "seed": seed, "iters": iters, "set": list(overrides), "wall_s": wall,
             "ms_per_iter": report["timings_s"]["per_iteration_ms"], "trajectory": traj,
             "feature_deg": feature["rotation_deg"], "joint_deg": joint["rotation_deg"],
             "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st["joint_stage"].get("heldout"), "kept": kept,
@@ -146,7 +147,9 @@ def plot(records: list[dict], path: Path) -> None:
 @click.option("--iters", type=int, default=2000, show_default=True)
 @click.option("--threads", type=int, default=2, show_default=True)
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-curves"), show_default=True)
-def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: Path) -> None:
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
+def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: Path,
+         overrides: tuple[str, ...]) -> None:
     import torch
     from colporf.cli import setup_logging
 
@@ -157,14 +160,14 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
     cref.feature_stage, cref.heldout_distances = cache, held
     results_path = work / "curves.json"
     records = json.loads(results_path.read_text()) if results_path.is_file() else []
-    done = {(r["scene"], r["field"], r["seed"], r["iters"]) for r in records}
+    done = {(r["scene"], r["field"], r["seed"], r["iters"], tuple(r.get("set", ()))) for r in records}
     for seed in map(int, seeds.split(",")):  # seeds outermost: a cut-short run still covers every scene and field
         for scene in [s for s in scenes.split(",") if s]:  # --scenes "": only the table of stored runs
             for field in fields.split(","):
-                if (scene, field, seed, iters) in done:
+                if (scene, field, seed, iters, overrides) in done:
                     continue
                 t0 = time.perf_counter()
-                r = run(scene, field, seed, iters, work, cache, held)
+                r = run(scene, field, seed, iters, work, cache, held, overrides)
                 records.append(r)
                 results_path.write_text(json.dumps(records, indent=1))  # after every run: resumable
                 click.echo(f"{scene:8s} {field:9s} seed {seed}: feature {r['feature_deg']:.4f} -> joint "
