@@ -24,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import torch
 
 from .cameras import checked_unprojection
+from .geometry import sampson_sq, skew
 from .workspace import HeldOutPair, Workspace
 from .writer import triangulate
 
@@ -64,14 +66,11 @@ def _sampson_px(rec: pycolmap.Reconstruction, pair: HeldOutPair) -> tuple[np.nda
     x1, ok1 = checked_unprojection(cam1, pair.uv1)
     x2, ok2 = checked_unprojection(cam2, pair.uv2)
     rel = im2.cam_from_world() * im1.cam_from_world().inverse()
-    t = np.asarray(rel.translation)
-    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ rel.rotation.matrix()
-    h1, h2 = np.c_[x1, np.ones(len(x1))], np.c_[x2, np.ones(len(x2))]
-    Ex1, Etx2 = h1 @ E.T, h2 @ E
-    num = np.einsum("ij,ij->i", h2, Ex1) ** 2
-    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    t = torch.as_tensor(rel.translation, dtype=torch.float64)
+    E = skew(t / t.norm().clamp_min(1e-300)) @ torch.as_tensor(rel.rotation.matrix())  # unit baseline: any model scale
+    err_sq = sampson_sq(torch.as_tensor(x1), torch.as_tensor(x2), E)  # normalised coordinates: F = E
     focal = 0.5 * (cam1.mean_focal_length() + cam2.mean_focal_length())
-    return np.sqrt(num / np.maximum(den, 1e-300)) * focal, ok1 & ok2
+    return err_sq.sqrt().numpy() * focal, ok1 & ok2
 
 
 def heldout_distances(recs: dict[str, pycolmap.Reconstruction],
