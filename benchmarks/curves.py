@@ -36,11 +36,11 @@ import colporf.refine as cref
 from colporf.config import apply_overrides, confs
 from colporf.evidence import significantly_lower
 from colporf.features import FeatureResult
+from dtu import DATA as DTU_DATA
 from trajectory import refine_logged
 
 ROOT = Path(__file__).resolve().parents[1]
-DTU_WORK = Path("/tmp/colporf-dtu65")
-DTU_IMAGES = ROOT.parent / "shared" / "data" / "dtu_scan65" / "images"
+DTU_WORK = Path("/tmp/colporf-dtu65")  # benchmarks/dtu.py's default --work
 
 
 def scene_paths(name: str, work: Path) -> tuple[Path, Path, Path, Path]:
@@ -56,7 +56,7 @@ def scene_paths(name: str, work: Path) -> tuple[Path, Path, Path, Path]:
     if name == "dtu":
         if not (DTU_WORK / "gt").is_dir():
             raise click.ClickException(f"{DTU_WORK} has no DTU cache: run benchmarks/dtu.py --rows none first")
-        return DTU_WORK / "sparse" / "0", DTU_IMAGES, DTU_WORK / "database.db", DTU_WORK / "gt"
+        return DTU_WORK / "sparse" / "0", DTU_DATA / "images", DTU_WORK / "database.db", DTU_WORK / "gt"
     raise click.BadParameter(f"unknown scene {name!r}", param_hint="--scenes")
 
 
