@@ -90,8 +90,9 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
                ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
     """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
-    better with the cameras it started from; without held-out matches, only if the user's matches
-    are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
+    better with the cameras it started from, or the user's matches are worse than with the input
+    cameras (so tolerances cannot add up: real capture 'tank' went 0.724 -> 0.756 px without this);
+    without held-out matches, only if the user's matches are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
     with the iterate average it ended at or below its start in 9 of 12 benchmark runs with ground
     truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
     matches cannot see is one that does not matter to them."""
@@ -102,11 +103,13 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
         stages["joint_stage"].update(decided_by="evidence", heldout=held)
         return kept
-    kept = not significantly_lower(d["start"], d["joint"])
+    kept = not significantly_lower(d["start"], d["joint"]) and ev.not_worse_than(ev_in)  # never worse than the input
     stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held}
     (logger.info if kept else logger.warning)(
         "joint_stage %s: the held-out pairs' matches give %.4f px with its cameras, %.4f px with those it"
-        " started from", "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean())
+        " started from; the database's matches %.3f px, against %.3f px with the input cameras",
+        "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean(), ev.mean_reprojection_error_px,
+        ev_in.mean_reprojection_error_px)
     return kept
 
 

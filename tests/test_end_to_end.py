@@ -65,7 +65,9 @@ def test_report_is_complete(default_refine: dict):
     held = joint["heldout"]
     assert held["pairs"] > 5 and held["matches"] > 500
     assert joint["decided_by"] == "heldout"
-    assert joint["kept"] or held["sampson_px"]["joint"] > held["sampson_px"]["start"]  # dropped only if worse
+    ev_in, ev_joint = report["stages"]["input"]["evidence"], joint["evidence"]
+    worse_than_input = ev_joint["mean_reprojection_error_px"] > ev_in["mean_reprojection_error_px"]
+    assert joint["kept"] or held["sampson_px"]["joint"] > held["sampson_px"]["start"] or worse_than_input
     assert held["sampson_px"]["start"] < held["sampson_px"]["input"]  # the feature stage undid the perturbation
 
 
