@@ -12,6 +12,7 @@ import click
 
 from . import ColporfError, __version__, logger
 from .config import apply_overrides, confs
+from .rundir import Interrupted
 
 PathArg = click.Path(path_type=Path)
 
@@ -23,6 +24,9 @@ def run_guarded(fn, verbose: bool) -> None:
     except ColporfError as e:
         click.echo(f"colporf: error: {e}", err=True)
         sys.exit(1)
+    except Interrupted as e:
+        click.echo(f"colporf: interrupted by {e}; {e.kept}", err=True)
+        sys.exit(e.exit_code)
     except KeyboardInterrupt:
         click.echo("colporf: interrupted; nothing was written", err=True)
         sys.exit(130)
@@ -69,12 +73,14 @@ def main() -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Any setting, e.g. --set render.rays=1024 --set loss.threshold=10.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT_DIR if it exists (only once the new one is complete).")
+@click.option("--resume", is_flag=True,
+              help="Continue a run of OUT_DIR that was stopped (Ctrl-C, SIGTERM, a crash) with the same inputs and settings.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
 def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None, preset: str,
            iters: int | None, device: str, pose_model: str, refine_intrinsics: str, no_epipolar: bool,
            no_feature_stage: bool, seed: int,
-           overrides: tuple[str, ...], overwrite: bool, quiet: bool, verbose: bool) -> None:
+           overrides: tuple[str, ...], overwrite: bool, resume: bool, quiet: bool, verbose: bool) -> None:
     """Refine the model in SPARSE_DIR (images in IMAGES_DIR) into OUT_DIR."""
     setup_logging(quiet, verbose)
 
@@ -93,7 +99,7 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
             conf.features.densify = conf.features.bundle_adjust = False
         apply_overrides(conf, list(overrides))
         refine_main(conf, sparse_dir, images_dir, out_dir, database=database, overwrite=overwrite,
-                    show_progress=not quiet)
+                    show_progress=not quiet, resume=resume)
         click.echo(f"colporf: refined model written to {out_dir} (report: {out_dir / 'report.json'})")
 
     run_guarded(job, verbose)

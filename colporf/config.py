@@ -2,12 +2,16 @@
 
 ``confs`` holds the presets: ``default`` (fast dense-grid field) and ``paper`` (the NeuS MLP
 field with the paper's sample counts, for comparisons). ``apply_overrides`` takes
-``--set section.key=value`` strings and checks their types.
+``--set section.key=value`` strings and checks their types; ``validate`` checks every value
+against ``BOUNDS`` (and the choices of the ``Literal`` settings), so a setting outside what the
+code can run is one clear line before any work, not a failure half-way.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -111,6 +115,7 @@ class RefineConfig:
     device: str = "auto"  # auto | cpu | cuda
     warmup: int = 100  # field learning-rate warm-up iterations
     log_every: int = 25  # loss history period
+    checkpoint_every: float = 60.0  # seconds between saves of the joint optimisation's state (for --resume)
     pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
@@ -159,4 +164,68 @@ def apply_overrides(conf: RefineConfig, items: list[str]) -> RefineConfig:
         except (ValueError, KeyError):
             raise ColporfError(f"--set {item!r}: {raw!r} is not a valid {type(current).__name__}") from None
         setattr(target, name, value)
+    return validate(conf)
+
+
+INF = math.inf
+BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every element
+    "iters": (1, INF), "seed": (0, 2**63 - 1), "holdout": (0, 0.5), "warmup": (0, INF), "log_every": (1, INF),
+    "checkpoint_every": (0, INF),
+    "pose.hidden": (1, 4096), "pose.layers": (0, 16), "pose.alpha": (1e-9, 1), "pose.lr": (0, 1),
+    "pose.average": (0, 1), "pose.start": (0, 0.99),
+    "intrinsics.max_focal": (0, 0.5), "intrinsics.max_pp": (0, 0.5), "intrinsics.max_dist": (0, 1),
+    "intrinsics.prior": (0, INF), "intrinsics.lr": (0, 1), "intrinsics.start": (0, 0.99),
+    "features.max_features": (1, 10**6), "features.peak_threshold": (1e-6, 1), "features.max_image_size": (16, 10**5),
+    "features.match_budget": (1, INF), "features.chunk_images": (1, 10**6), "features.chunk_pairs": (1, 10**6),
+    "features.min_images": (1, INF), "features.min_obs_focal": (0, INF), "features.min_obs_distortion": (0, INF),
+    "features.max_rounds": (1, 100), "features.threads": (1, 1024),
+    "field.resolutions": (2, 1024), "field.channels": (1, 64), "field.plane_resolutions": (2, 8192),
+    "field.plane_channels": (1, 64), "field.hidden": (1, 4096), "field.geo_features": (1, 1024),
+    "field.coarse_to_fine": (0, 1), "field.sphere_radius": (0.01, 0.99), "field.init_variance": (-1, 1),
+    "field.lr": (0, 1), "field.mlp_layers": (2, 32), "field.mlp_hidden": (1, 4096), "field.mlp_freqs": (0, 16),
+    "field.colour_layers": (1, 32), "field.colour_hidden": (1, 4096),
+    "render.rays": (1, 10**6), "render.max_image_size": (0, 10**5), "render.images_per_batch": (1, 10**4),
+    "render.samples": (2, 4096), "render.samples_outside": (0, 4096), "render.importance": (0, 4096),
+    "render.far": (1.5, 1e6), "render.eikonal_points": (2, 10**7), "render.fd_eps": (1e-6, 0.1),
+    "loss.colour": (0, INF), "loss.eikonal": (0, INF), "loss.epipolar": (0, INF), "loss.threshold": (1e-3, INF),
+    "loss.pairs": (1, 10**6), "loss.matches": (1, 10**6),
+}
+NON_EMPTY = {"field.resolutions", "field.plane_resolutions"}
+
+
+def _check(key: str, value: Any, hint: Any) -> None:
+    choices = typing.get_args(hint) if typing.get_origin(hint) is Literal else ()
+    if choices and value not in choices:
+        raise ColporfError(f"setting {key} = {value!r}: must be one of {', '.join(map(str, choices))}")
+    items = value if isinstance(value, tuple) else (value,)
+    if key in NON_EMPTY and not items:
+        raise ColporfError(f"setting {key} must not be empty")
+    if key == "field.coarse_to_fine" and (len(items) != 2 or items[0] > items[1]):
+        raise ColporfError(f"setting {key} = {value!r}: needs two fractions, start <= end")
+    low, high = BOUNDS.get(key, (-INF, INF))
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if key in NON_EMPTY and not float(v).is_integer():
+            raise ColporfError(f"setting {key} = {value!r}: resolutions are whole numbers")
+        if not math.isfinite(v):
+            raise ColporfError(f"setting {key} = {value!r}: must be a finite number")
+        if not low <= v <= high:
+            raise ColporfError(f"setting {key} = {value!r}: must be between {low:g} and {high:g}")
+
+
+def validate(conf: RefineConfig) -> RefineConfig:
+    """Every setting within what the code can run (``BOUNDS``, ``Literal`` choices), else ColporfError."""
+    def walk(obj: Any, prefix: str) -> None:
+        hints = typing.get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            value, key = getattr(obj, f.name), prefix + f.name
+            if dataclasses.is_dataclass(value):
+                walk(value, key + ".")
+            else:
+                _check(key, value, hints[f.name])
+
+    if conf.device not in ("auto", "cpu", "cuda"):
+        raise ColporfError(f"setting device = {conf.device!r}: must be one of auto, cpu, cuda")
+    walk(conf, "")
     return conf

@@ -15,7 +15,9 @@ touched.
 
 from __future__ import annotations
 
+import os
 import shutil
+import sqlite3
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,19 +48,49 @@ class FeatureResult:
     log: list[dict] = field(default_factory=list)
 
 
-def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) -> Path:
-    """A new workspace database with denser SIFT features of the registered images, matched and
-    verified on the pairs the user's database verified (so its cost grows with those pairs).
-    Extraction and matching run in chunks, for progress with a time estimate."""
-    pairs = ws.pairs
-    dense = ws.root / "database_dense.db"
-    shutil.copyfile(ws.database, dense)
+def _dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
+    """``dense``, opened; created as a copy of the workspace database without features or matches
+    (under a temporary name, so its existence means it was prepared), or, left by an interrupted
+    run, cleared of the last image's keypoints without descriptors and of matches without a
+    verified geometry: what a stop between COLMAP's two writes can leave."""
+    if not dense.is_file():
+        tmp = dense.with_name(dense.name + ".tmp")
+        shutil.copyfile(ws.database, tmp)
+        db = pycolmap.Database.open(str(tmp))
+        try:
+            for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_descriptors, db.clear_keypoints):
+                clear()
+        finally:
+            db.close()
+        os.replace(tmp, dense)
     db = pycolmap.Database.open(str(dense))
+    half = [i for i in ws.names if db.exists_keypoints(i) and not db.exists_descriptors(i)]
+    for a, b in ws.pairs:
+        if db.exists_matches(a, b) and not db.exists_two_view_geometry(a, b):
+            db.delete_matches(a, b)
+    if half:
+        db.close()
+        with sqlite3.connect(dense) as con:
+            con.executemany("DELETE FROM keypoints WHERE image_id = ?", [(i,) for i in half])
+        db = pycolmap.Database.open(str(dense))
+    return db
+
+
+def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
+    """``dense``: a database with denser SIFT features of the registered images, matched and
+    verified on the pairs the user's database verified (so its cost grows with those pairs).
+    Extraction and matching run in chunks, for progress with a time estimate; what ``dense``
+    already holds (left by an interrupted run) is not done again."""
+    db = _dense_database(ws, dense)
     try:
-        for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_descriptors, db.clear_keypoints):
-            clear()
+        todo_images = [i for i in registered_ids(ws.rec) if not db.exists_keypoints(i)]
+        todo_pairs = [(a, b) for a, b in ws.pairs if not db.exists_two_view_geometry(a, b)]
     finally:
         db.close()
+    pairs = ws.pairs
+    if len(todo_images) < len(ws.names) or len(todo_pairs) < len(pairs):
+        logger.info("denser SIFT: resuming with %d of %d images and %d of %d pairs left", len(todo_images),
+                    len(ws.names), len(todo_pairs), len(pairs))
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
     extract.max_image_size = conf.max_image_size
@@ -71,19 +103,19 @@ def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) 
     match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
     match.use_gpu, match.num_threads = False, conf.threads
     verify.ransac.random_seed = 0
-    names = [ws.rec.images[i].name for i in registered_ids(ws.rec)]
+    names = [ws.rec.images[i].name for i in todo_images]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
                       disable=not show_progress, dynamic_ncols=True):
             with native_stderr_to(log):
                 pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
                                           extraction_options=extract, device=pycolmap.Device.cpu)
-        for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
+        for k in tqdm(range(0, len(todo_pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
                       disable=not show_progress, dynamic_ncols=True):
             pairing = pycolmap.ImportedPairingOptions()
             pairing.match_list_path = str(ws.root / "pairs.txt")
             (ws.root / "pairs.txt").write_text("".join(
-                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
+                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in todo_pairs[k:k + conf.chunk_pairs]))
             with native_stderr_to(log):
                 pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
                                            verification_options=verify, device=pycolmap.Device.cpu)
@@ -95,7 +127,7 @@ def densify(ws: Workspace, conf: FeatureConfig, log: Path, show_progress: bool) 
         n_pairs = db.num_verified_image_pairs()
     finally:
         db.close()
-    logger.info("denser SIFT: %d keypoints in %d images, %d of %d pairs verified", n_kp, len(names), n_pairs,
+    logger.info("denser SIFT: %d keypoints in %d images, %d of %d pairs verified", n_kp, len(ws.names), n_pairs,
                 len(pairs))
     return dense
 

@@ -5,17 +5,18 @@ stage (denser SIFT + bundle adjustment); joint PoRF optimisation; re-triangulati
 stage the user's own verified matches are triangulated with its cameras (:mod:`colporf.evidence`);
 a stage that makes their reprojection error higher or loses observations is not kept.
 
-OUT_DIR is assembled in a sibling staging folder and moved into place at the end, so it is
-written whole or not at all; the inputs are only read.
+OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,
+staging) and moved into place at the end, so it is written whole or not at all; the inputs
+are only read.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
+import pickle
 import shutil
-import tempfile
+import signal
 import time
 from pathlib import Path
 
@@ -26,15 +27,17 @@ import torch
 from . import ColporfError, logger
 from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
 from .colmap_io import find_database, load_images, model_format, read_matches, read_model
-from .config import RefineConfig
+from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
+from .rundir import Interrupted, RunDir, StopSignals, atomic_write, fingerprint
 from .scene import Scene, build_scene
 from .trainer import TrainResult, train
 from .workspace import Workspace, build_workspace, to_user_names
-from .writer import align_centres, refined_camera, sim3_apply, to_world, triangulate, updated_model
+from .writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
+                     updated_model)
 
 
 def pick_device(name: str) -> torch.device:
@@ -47,9 +50,7 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def check_output(out: Path, inputs: list[Path], overwrite: bool) -> None:
-    if out.exists() and not overwrite:
-        raise ColporfError(f"output {out} already exists (use --overwrite to replace it)")
+def check_overlap(out: Path, inputs: list[Path]) -> None:
     for p in inputs:
         r, o = p.resolve(), out.resolve()
         if r == o or o in r.parents or r in o.parents:
@@ -68,23 +69,60 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
     return kept
 
 
-def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, log: Path,
+def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
                   show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment, gated on the user's matches: (result, the model the joint
     stage starts from, its evidence). A shared-camera result that is not kept is retried with
-    every COLMAP camera on its own; if neither is kept, the joint stage starts from the input."""
-    dense = densify(ws, conf.features, log, show_progress) if conf.features.densify else ws.database
-    feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress)
-    if not conf.features.bundle_adjust:
+    every COLMAP camera on its own; if neither is kept, the joint stage starts from the input.
+    The denser database grows in ``folder`` (an interrupted run continues it)."""
+    f = conf.features
+    dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
+    feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
+    check_finite(feat.rec, "the feature stage")
+    if not f.bundle_adjust:
         return feat, feat.rec, ev_in
     ev = evidence(feat.rec, ws, log)
     kept = gate("feature_stage", ev, ev_in, stages)
     if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
         logger.info("feature stage again with every COLMAP camera on its own")
-        feat = adjust(ws, dense, conf.intrinsics.mode, conf.features, log, show_progress, share=False)
+        feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress, share=False)
+        check_finite(feat.rec, "the feature stage")
         ev = evidence(feat.rec, ws, log)
         kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
     return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)
+
+
+def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
+                            log: Path, show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
+    (``feature/result.pkl`` is written last: its presence means the stage is complete)."""
+    done = run.feature / "result.pkl"
+    if done.is_file():
+        try:
+            with open(done, "rb") as fh:
+                saved = pickle.load(fh)
+            rec = pycolmap.Reconstruction(str(run.feature / "model"))
+        except Exception as e:
+            raise ColporfError(f"cannot read the saved feature stage in {run.feature} ({e}); rerun without"
+                               " --resume") from None
+        feat = FeatureResult(rec, run.feature / "database_dense.db" if saved["dense"] else ws.database,
+                             saved["groups"], saved["log"])
+        stages.update(saved["stages"])
+        logger.info("feature stage: the saved result of the interrupted run")
+        return feat, feat.rec if saved["start_is_feature"] else ws.rec, saved["evidence"]
+    run.joint.unlink(missing_ok=True)  # it belongs to a feature stage that is being redone
+    run.feature.mkdir(exist_ok=True)
+    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress)
+    model = run.feature / "model"
+    shutil.rmtree(model, ignore_errors=True)
+    model.mkdir()
+    feat.rec.write_binary(str(model))
+    saved = {"dense": conf.features.densify, "groups": feat.groups, "log": feat.log, "evidence": ev_start,
+             "start_is_feature": start is feat.rec,
+             "stages": {k: v for k, v in stages.items() if k.startswith("feature_stage")}}
+    atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
+    logger.debug("checkpoint: feature stage saved")
+    return feat, start, ev_start
 
 
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
@@ -163,65 +201,100 @@ def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, w
 
 
 def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None = None,
-         overwrite: bool = False, show_progress: bool = True) -> pycolmap.Reconstruction:
-    """Refine the model in ``sparse_dir`` and write it, with ``report.json``, to ``out_dir``."""
+         overwrite: bool = False, show_progress: bool = True, resume: bool = False) -> pycolmap.Reconstruction:
+    """Refine the model in ``sparse_dir`` and write it, with ``report.json``, to ``out_dir``.
+
+    Everything is written in the output's run folder (:class:`RunDir`); ``out_dir`` appears whole at
+    the end or not at all. SIGINT/SIGTERM stop between two steps (:class:`Interrupted`, with what
+    was kept); ``resume`` continues from what a stopped run of the same inputs and settings kept."""
     t0 = time.perf_counter()
+    validate(conf)
     logger.info("config: %s", json.dumps(conf.to_dict()))
     database = find_database(sparse_dir, database)
-    check_output(out_dir, [sparse_dir, images_dir, database], overwrite)
+    check_overlap(out_dir, [sparse_dir, images_dir, database])
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
     device = pick_device(conf.device)
-    torch.manual_seed(conf.seed)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.colporf-", dir=out_dir.parent))
-    timings: dict[str, float] = {}
-    try:
-        log = staging / "colmap.log"
-        ws = build_workspace(rec, images_dir, database, staging / "work", conf.holdout)
-        image_ids = sorted(ws.names, key=ws.names.get)
-        images = load_images(rec, image_ids, images_dir, conf.render.max_image_size, show_progress)
-        timings["check_and_load"] = time.perf_counter() - t0
-        ev_in = evidence(ws.rec, ws, log)
-        stages: dict = {"input": {"evidence": ev_in.to_dict(), "kept": True}}
-        logger.info("input cameras on the database's matches: %.3f px, %d observations",
-                    ev_in.mean_reprojection_error_px, ev_in.observations)
-
-        t = time.perf_counter()
-        feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, log, show_progress)
-        timings["feature_stage"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        matches = read_matches(feat.database, image_ids)
-        scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
-                            conf.intrinsics.mode == "all").to(device)
-        del images
-        model = PoRFModel(scene, conf).to(device)
-        timings["before_training"] = time.perf_counter() - t0
-        result = train(model, conf, show_progress=show_progress)
-        posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
-        chosen = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages) else start
-        timings["joint_stage"] = time.perf_counter() - t
-
-        logger.info("re-triangulating the points with the refined cameras")
-        final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
-        shutil.rmtree(ws.root)
-        (final.write_binary if fmt == "bin" else final.write_text)(str(staging))
-        timings["total"] = time.perf_counter() - t0
-        report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
-                             timings, device)
-        (staging / "report.json").write_text(json.dumps(report, indent=1))
-        save_field(staging / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])
-        plot_report(report, staging / "report.png")
-        if out_dir.exists():  # --overwrite: swap only once the new model is complete
-            old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-            os.replace(out_dir, old / "model")
-            os.replace(staging, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(staging, out_dir)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+    run = RunDir(out_dir)
+    with StopSignals() as stop:
+        run.acquire()
+        try:
+            if out_dir.exists() and not overwrite:
+                raise ColporfError(f"output {out_dir} already exists (use --overwrite to replace it)")
+            settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
+            names = [rec.images[i].name for i in rec.reg_image_ids()]
+            resumed = run.prepare(fingerprint(settings, device.type, sparse_dir, images_dir, database, names), resume)
+            final = _refine(conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed)
+            run.publish(stop)
+        except (Interrupted, KeyboardInterrupt) as e:
+            kept = run.close(keep_checkpoints=True)
+            raise Interrupted(getattr(e, "signum", signal.SIGINT), f"{out_dir} was not written; " + (
+                f"kept for --resume (in {run.root}): {kept}" if kept else "nothing was kept")) from None
+        except BaseException as e:
+            full = isinstance(e, Exception) and not isinstance(e, ColporfError) and disk_full(run.root)
+            run.close(keep_checkpoints=False)
+            if full:
+                raise ColporfError(f"no space left on the device of {out_dir.parent}; nothing was written") from None
+            if isinstance(e, OSError):
+                raise ColporfError(f"{e.strerror or e}: {e.filename or out_dir}; nothing was written") from None
+            raise
+        run.close(keep_checkpoints=False)
     logger.info("wrote %s", out_dir)
+    return final
+
+
+def disk_full(path: Path, margin: int = 1 << 20) -> bool:
+    """Whether the file system of ``path`` has (almost) no space left: COLMAP reports a full disk
+    as a plain write or SQLite failure."""
+    try:
+        return shutil.disk_usage(path).free < margin
+    except OSError:
+        return False
+
+
+def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_dir: Path, database: Path,
+            device: torch.device, run: RunDir, stop: StopSignals, show_progress: bool, t0: float,
+            resumed: bool) -> pycolmap.Reconstruction:
+    """The stages, in the run folder; the complete output in ``run.staging``."""
+    torch.manual_seed(conf.seed)
+    timings: dict[str, float] = {}
+    log = run.staging / "colmap.log"
+    ws = build_workspace(rec, images_dir, database, run.work, conf.holdout)
+    image_ids = sorted(ws.names, key=ws.names.get)
+    images = load_images(rec, image_ids, images_dir, conf.render.max_image_size, show_progress)
+    timings["check_and_load"] = time.perf_counter() - t0
+    ev_in = evidence(ws.rec, ws, log)
+    stages: dict = {"input": {"evidence": ev_in.to_dict(), "kept": True}}
+    logger.info("input cameras on the database's matches: %.3f px, %d observations",
+                ev_in.mean_reprojection_error_px, ev_in.observations)
+
+    t = time.perf_counter()
+    feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress)
+    timings["feature_stage"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    matches = read_matches(feat.database, image_ids)
+    scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
+                        conf.intrinsics.mode == "all").to(device)
+    del images
+    model = PoRFModel(scene, conf).to(device)
+    timings["before_training"] = time.perf_counter() - t0
+    result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
+    posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
+    check_finite(posed, "the joint optimisation")
+    chosen = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages) else start
+    timings["joint_stage"] = time.perf_counter() - t
+
+    logger.info("re-triangulating the points with the refined cameras")
+    final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
+    check_finite(final, "the final triangulation")
+    out = run.staging
+    (final.write_binary if fmt == "bin" else final.write_text)(str(out))
+    timings["total"] = time.perf_counter() - t0
+    report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
+                         timings, device)
+    report["resumed"] = resumed
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    save_field(out / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])
+    plot_report(report, out / "report.png")
     return final

@@ -76,6 +76,20 @@ def updated_model(rec: pycolmap.Reconstruction, image_ids: list[int], R_c2w: np.
     return out
 
 
+def check_finite(rec: pycolmap.Reconstruction, what: str) -> None:
+    """Stop with one line if any camera parameter, pose or 3D point of ``rec`` is not finite:
+    a NaN must never reach a written model."""
+    bad = [f"camera {i}" for i, cam in rec.cameras.items() if not np.all(np.isfinite(cam.params))]
+    bad += [f"image {im.name}" for im in rec.images.values()
+            if im.has_pose and not np.all(np.isfinite(im.cam_from_world().matrix()))]
+    n_points = sum(not np.all(np.isfinite(p.xyz)) for p in rec.points3D.values())
+    if n_points:
+        bad.append(f"{n_points} 3D points")
+    if bad:
+        raise ColporfError(f"{what} produced non-finite values ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''});"
+                           " nothing was written")
+
+
 @contextmanager
 def native_stderr_to(path: Path) -> Iterator[None]:
     """Send C++-level stderr (COLMAP's glog) to ``path`` for a while: pycolmap's triangulation

@@ -187,9 +187,9 @@ def test_non_finite_loss_stops_and_writes_nothing(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     out = tmp_path / "out"
     result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "20",
-                     "--set", "field.lr=inf", "-q")
-    assert_clean_failure(result, out, "non-finite loss")
-    assert "at iteration 1" in result.stderr
+                     "--set", "loss.colour=1e300", "--set", "features.densify=false", "-q")  # inf in float32
+    assert_clean_failure(result, out, "non-finite loss (total)")
+    assert "at iteration 0" in result.stderr
 
 
 def test_bad_setting_is_one_line(tmp_path: Path):

@@ -22,7 +22,7 @@ def test_densify_keeps_images_and_cameras_and_adds_matches(tmp_path: Path):
     before = tree_hashes(BUNDLED)
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
-    dense = densify(ws, FeatureConfig(), tmp_path / "log", show_progress=False)
+    dense = densify(ws, FeatureConfig(), tmp_path / "dense.db", tmp_path / "log", show_progress=False)
     src, dst = pycolmap.Database.open(str(ws.database)), pycolmap.Database.open(str(dense))
     try:
         assert {(i.image_id, i.name, i.camera_id) for i in src.read_all_images()} == \
