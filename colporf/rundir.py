@@ -86,13 +86,15 @@ class StopSignals:
         return self._pending
 
     @contextmanager
-    def deferred(self) -> Iterator[None]:
+    def deferred(self, raise_after: bool = True) -> Iterator[None]:
+        """Signals wait until the block ends; then the first one raises (unless not ``raise_after``:
+        a stop asked for while the output was being moved into place comes too late to matter)."""
         self._depth += 1
         try:
             yield
         finally:
             self._depth -= 1
-        if not self._depth and self._pending is not None:
+        if raise_after and not self._depth and self._pending is not None:
             raise Interrupted(self._pending)
 
 
@@ -169,6 +171,8 @@ class RunDir:
         """Take the output's lock, or stop with one line if another run holds it. A folder left by a
         run that is gone (its lock free) is noted in ``stale_pid``; an interrupted ``--overwrite``
         swap that left no OUT_DIR gets the old one back."""
+        if self.out.parent.exists() and not self.out.parent.is_dir():
+            raise ColporfError(f"cannot create the run folder {self.root}: {self.out.parent} is not a folder")
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
             while True:
@@ -238,7 +242,7 @@ class RunDir:
 
     def publish(self, stop: StopSignals) -> None:
         """Move the complete staging folder into place (replacing OUT_DIR if it exists); not cut by a signal."""
-        with stop.deferred():
+        with stop.deferred(raise_after=False):
             if self.out.exists():
                 os.replace(self.out, self.root / "old")
                 os.replace(self.staging, self.out)
