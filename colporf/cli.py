@@ -37,6 +37,24 @@ def run_guarded(fn, verbose: bool) -> None:
         sys.exit(2)
 
 
+def run() -> None:
+    """The console entry point: ``main``, with click's own usage errors (an unknown option, a bad
+    choice) as one ``colporf: error:`` line too, instead of a usage block."""
+    try:
+        code = main.main(standalone_mode=False)
+    except click.exceptions.NoArgsIsHelpError as e:  # plain ``colporf``: the help, as usual
+        click.echo(e.ctx.get_help(), err=True)
+        sys.exit(e.exit_code)
+    except click.ClickException as e:
+        hint = f" (see {e.ctx.command_path} --help)" if getattr(e, "ctx", None) is not None else ""
+        click.echo(f"colporf: error: {e.format_message()}{hint}", err=True)
+        sys.exit(e.exit_code)
+    except click.exceptions.Abort:  # Ctrl-C while click itself was reading input
+        click.echo("colporf: interrupted; nothing was written", err=True)
+        sys.exit(130)
+    sys.exit(code or 0)
+
+
 def setup_logging(quiet: bool, verbose: bool) -> None:
     level = logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
     handler = logging.StreamHandler()

@@ -32,7 +32,7 @@ from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
-from .rundir import Interrupted, RunDir, StopSignals, atomic_write, fingerprint
+from .rundir import Interrupted, RunDir, StopSignals, atomic_write, fingerprint, torch_save
 from .scene import Scene, build_scene
 from .trainer import TrainResult, train
 from .workspace import Workspace, build_workspace, to_user_names
@@ -176,7 +176,7 @@ FIELD_FILE = "field.pt"
 def save_field(path: Path, model: PoRFModel, scene: Scene, sim: pycolmap.Sim3d, joint_kept: bool) -> None:
     """The trained scene field with what maps its normalised frame to the output's world frame
     (x_out = s R (x_norm * scale + centre) + t), for ``colporf mesh``."""
-    torch.save({
+    torch_save({
         "field_config": dataclasses.asdict(model.conf.field),
         "state": {k: v.detach().cpu() for k, v in model.field.state_dict().items()},
         "centre": scene.norm.centre.tolist(), "scale": float(scene.norm.scale),

@@ -108,6 +108,18 @@ def atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+def torch_save(obj: object, path: Path) -> None:
+    """``torch.save`` through :func:`atomic_write`, into a file we close: torch's own writer keeps a
+    file it failed to finish (a full disk) open, and its space taken, until the process ends."""
+    import torch  # only where a torch state is written: the lock and fingerprint need no torch
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+
+    atomic_write(path, write)
+
+
 def _file_digest(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -18,7 +18,7 @@ from . import ColporfError, logger
 from .config import RefineConfig
 from .geometry import rotation_angle_deg
 from .model import PoRFModel
-from .rundir import Interrupted, StopSignals, atomic_write
+from .rundir import Interrupted, StopSignals, torch_save
 
 
 @dataclass
@@ -57,7 +57,7 @@ def _save(path: Path, it: int, model: PoRFModel, opt: torch.optim.Optimizer, gen
     exactly (same random draws, same Adam moments, same running average)."""
     state = {"iteration": it, "model": model.state_dict(), "optim": opt.state_dict(), "generator": gen.get_state(),
              "history": history, "sums": sums, "seconds": seconds}
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
+    torch_save(state, path)
 
 
 def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, checkpoint: Path | None = None,

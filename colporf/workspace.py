@@ -115,7 +115,7 @@ def byte_copy(path: Path, dst: Path) -> Path:
     database creates -shm/-wal files beside it, and pycolmap upgrades old schemas on open.
     """
     if not path.is_file():
-        raise ColporfError(f"database {path} does not exist")
+        raise ColporfError(f"database {path} {'is not a file' if path.exists() else 'does not exist'}")
     with open(path, "rb") as f:
         if f.read(16) != b"SQLite format 3\x00":
             raise ColporfError(f"database {path} is not an SQLite file")

@@ -334,7 +334,7 @@ def test_simulated_write_failure_is_one_line_and_leaves_nothing(tmp_path: Path, 
     out = tmp_path / "out"
 
     def no_space(obj, path, *a, **kw):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), getattr(path, "name", str(path)))
 
     monkeypatch.setattr(torch, "save", no_space)
     result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "5", *FAST, "-q")
