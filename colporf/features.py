@@ -48,7 +48,7 @@ class FeatureResult:
     log: list[dict] = field(default_factory=list)
 
 
-def _dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
+def dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
     """``dense``, opened; created as a copy of the workspace database without features or matches
     (under a temporary name, so its existence means it was prepared), or, left by an interrupted
     run, cleared of the last image's keypoints without descriptors and of matches without a
@@ -81,7 +81,7 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     verified on the pairs the user's database verified (so its cost grows with those pairs).
     Extraction and matching run in chunks, for progress with a time estimate; what ``dense``
     already holds (left by an interrupted run) is not done again."""
-    db = _dense_database(ws, dense)
+    db = dense_database(ws, dense)
     try:
         todo_images = [i for i in registered_ids(ws.rec) if not db.exists_keypoints(i)]
         todo_pairs = [(a, b) for a, b in ws.pairs if not db.exists_two_view_geometry(a, b)]

@@ -231,10 +231,12 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
             raise Interrupted(getattr(e, "signum", signal.SIGINT), f"{out_dir} was not written; " + (
                 f"kept for --resume (in {run.root}): {kept}" if kept else "nothing was kept")) from None
         except BaseException as e:
-            full = isinstance(e, Exception) and not isinstance(e, ColporfError) and disk_full(run.root)
-            run.close(keep_checkpoints=False)
+            full = isinstance(e, Exception) and disk_full(run.root)  # whatever hit it (COLMAP, SQLite, torch), and
+            run.close(keep_checkpoints=False)  # however it said so (a failed triangulation, a torn file)
             if full:
-                raise ColporfError(f"no space left on the device of {out_dir.parent}; nothing was written") from None
+                reason = str(e).strip().splitlines()[-1][:120] if str(e).strip() else type(e).__name__
+                raise ColporfError(f"no space left on the device of {out_dir.parent} ({reason}); nothing was"
+                                   " written") from None
             if isinstance(e, OSError):
                 raise ColporfError(f"{e.strerror or e}: {e.filename or out_dir}; nothing was written") from None
             raise

@@ -176,6 +176,7 @@ class RunDir:
         self.work, self.feature, self.staging = self.root / "work", self.root / "feature", self.root / "staging"
         self.joint = self.root / "joint.pt"
         self._lock_fd: int | None = None
+        self._made: list[Path] = []  # parent folders this run created (removed again if nothing is written)
         self._prepared = False
         self.stale_pid: str | None = None
 
@@ -186,6 +187,7 @@ class RunDir:
         if self.out.parent.exists() and not self.out.parent.is_dir():
             raise ColporfError(f"cannot create the run folder {self.root}: {self.out.parent} is not a folder")
         try:
+            self._made = [p for p in (self.out.parent, *self.out.parent.parents) if not p.exists()]
             self.out.parent.mkdir(parents=True, exist_ok=True)
             while True:
                 self.root.mkdir(exist_ok=True)
@@ -284,10 +286,11 @@ class RunDir:
                 _remove(p)
         if not kept:
             (self.root / "lock").unlink(missing_ok=True)  # while we hold it: a waiting run retries on a new one
-            try:
-                self.root.rmdir()
-            except OSError:
-                pass
+            for p in [self.root] + ([] if self.out.exists() else self._made):
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
         os.close(self._lock_fd)
         self._lock_fd = None
         return ", ".join(kept)

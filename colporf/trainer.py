@@ -81,10 +81,14 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, chec
     sums: list[Tensor] = []
     first, done_seconds = 0, 0.0
     if checkpoint is not None and checkpoint.is_file():
-        state = torch.load(checkpoint, map_location=dev, weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optim"])
-        gen.set_state(state["generator"].cpu() if dev.type == "cpu" else state["generator"])
+        try:
+            state = torch.load(checkpoint, map_location=dev, weights_only=True)
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optim"])
+            gen.set_state(state["generator"].cpu())  # a CPU byte tensor, whatever the generator's device
+        except Exception as e:
+            raise ColporfError(f"cannot read the checkpoint {checkpoint} ({type(e).__name__}); rerun without"
+                               " --resume") from None
         first, history, sums, done_seconds = state["iteration"], state["history"], state["sums"], state["seconds"]
         logger.info("joint optimisation: resuming at iteration %d of %d", first, conf.iters)
     start = time.perf_counter() - done_seconds

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pycolmap
 from colporf.cameras import group_cameras, set_freedom
 from colporf.colmap_io import read_matches
 from colporf.config import FeatureConfig
-from colporf.features import bundle_adjust, densify
+from colporf.features import dense_database, bundle_adjust, densify
 from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED, tree_hashes
@@ -65,3 +66,28 @@ def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_pat
     set_freedom(groups, obs, "none", 3, 300, 3000)
     fixed = bundle_adjust(tri, groups, 1, tmp_path / "log")
     assert fixed.cameras[1].params.tolist() == cam_in.params.tolist()
+
+
+def test_an_interrupteddense_database_is_cleaned_of_half_writes(tmp_path: Path):
+    """What a stop between COLMAP's two writes leaves: keypoints without descriptors, matches
+    without a verified geometry. Both go, so extraction and matching redo exactly those."""
+    rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
+    dense = tmp_path / "dense.db"
+    shutil.copyfile(ws.database, dense)  # keypoints (no descriptors) and verified geometries
+    (a, b), rest = ws.pairs[0], ws.pairs[1:]
+    db = pycolmap.Database.open(str(dense))
+    geom = db.read_two_view_geometry(a, b)
+    db.delete_two_view_geometry(a, b)
+    db.write_matches(a, b, np.asarray(geom.inlier_matches, dtype=np.uint32))
+    sift = np.zeros((db.num_keypoints_for_image(a), 128), np.uint8)
+    db.write_descriptors(a, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, sift))
+    db.close()
+    db = dense_database(ws, dense)
+    try:
+        assert db.exists_keypoints(a) and db.exists_descriptors(a)  # complete: kept
+        assert not any(db.exists_keypoints(i) for i in ws.names if i != a)  # keypoints without descriptors: gone
+        assert not db.exists_matches(a, b) and not db.exists_two_view_geometry(a, b)
+        assert all(db.exists_two_view_geometry(i, j) for i, j in rest)
+    finally:
+        db.close()

@@ -369,3 +369,12 @@ def test_non_finite_model_values_are_refused_before_writing():
     cam.params = params
     with pytest.raises(ColporfError, match=r"\(camera 1, 1 3D points\)"):
         check_finite(rec, "x")
+
+
+def test_a_failed_run_removes_the_folders_it_made(tmp_path: Path):
+    project = copy_project(tmp_path / "project")
+    (project / "database.db").write_text("not a database")
+    out = tmp_path / "new" / "deeper" / "out"
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, *FAST, "-q")
+    assert result.exit_code == 1 and "is not an SQLite file" in result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["project"]
