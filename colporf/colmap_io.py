@@ -6,6 +6,9 @@ the file and the problem; nothing here writes to the inputs.
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +29,7 @@ VERIFIED = {
     pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
     pycolmap.TwoViewGeometryConfiguration.CALIBRATED_RIG,
 }
+MAX_SIZE = 100_000  # px: a camera larger than this is a damaged model, not a photo
 MIN_INLIERS = 15  # pairs with fewer verified inliers carry no usable geometry
 STEP = 1e-4  # Jacobian step in normalised units: well inside the linear range, far above round-off
 
@@ -44,9 +48,48 @@ def model_format(sparse_dir: Path) -> str:
     )
 
 
+PROBE = """
+import resource, sys
+resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[3]), int(sys.argv[3])))
+import pycolmap
+try:
+    getattr(pycolmap.Reconstruction(), "read_" + sys.argv[2])(sys.argv[1])
+except MemoryError:
+    sys.exit("COLMAP's reader ran out of memory (truncated or damaged files?)")
+except Exception as e:
+    sys.exit(str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__)
+"""
+
+
+def probe_model(sparse_dir: Path, ext: str) -> None:
+    """Read the model once in a child process, bounded in time and memory, and turn any failure
+    into one line. COLMAP's binary reader has no end-of-file checks: on a truncated points3D.bin it
+    loops reading garbage track lengths (12 GB in two minutes, measured), and damaged files can
+    crash it; neither may take colporf down or hang it."""
+    size = sum(p.stat().st_size for p in sparse_dir.iterdir() if p.is_file())
+    memory, seconds = (2 << 30) + 50 * size, 60 + size / 20e6  # pycolmap itself maps 0.4 GB
+    cmd = [sys.executable, "-c", PROBE, str(sparse_dir), "binary" if ext == "bin" else "text", str(memory)]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, errors="replace", timeout=seconds)
+    except subprocess.TimeoutExpired:
+        raise ColporfError(f"cannot read the COLMAP model in {sparse_dir}: COLMAP's reader did not finish in"
+                           f" {seconds:.0f} s (truncated or damaged files?)") from None
+    if proc.returncode < 0:
+        raise ColporfError(f"cannot read the COLMAP model in {sparse_dir}: COLMAP's reader crashed"
+                           f" ({signal.Signals(-proc.returncode).name}; damaged files?)")
+    if proc.returncode:
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+        reason = lines[-1] if lines else f"exit status {proc.returncode}"
+        legacy = [f"{n}.{ext}" for n in ("rigs", "frames") if not (sparse_dir / f"{n}.{ext}").is_file()]
+        if len(legacy) == 1:  # COLMAP 3.x models have neither, 4.x models both
+            reason += f" ({legacy[0]} is missing, its partner is not)"
+        raise ColporfError(f"cannot read the COLMAP model in {sparse_dir}: {reason}")
+
+
 def read_model(sparse_dir: Path) -> pycolmap.Reconstruction:
     """Read and sanity-check a COLMAP model; reject what colporf cannot refine."""
     ext = model_format(sparse_dir)
+    probe_model(sparse_dir, ext)
     try:
         rec = pycolmap.Reconstruction()
         (rec.read_binary if ext == "bin" else rec.read_text)(str(sparse_dir))
@@ -61,7 +104,10 @@ def read_model(sparse_dir: Path) -> pycolmap.Reconstruction:
                 f"camera {cam_id} uses the {cam.model_name} model, which is not a perspective camera; "
                 "colporf supports perspective COLMAP models (PINHOLE, SIMPLE_RADIAL, OPENCV, ...)"
             )
-        if not np.all(np.isfinite(cam.params)) or cam.mean_focal_length() <= 0:
+        if not (0 < cam.width <= MAX_SIZE and 0 < cam.height <= MAX_SIZE):
+            raise ColporfError(f"camera {cam_id} has an invalid image size {cam.width}x{cam.height}")
+        size = max(cam.width, cam.height)
+        if not np.all(np.isfinite(cam.params)) or not 1e-3 * size < cam.mean_focal_length() < 1e3 * size:
             raise ColporfError(f"camera {cam_id} has invalid parameters {list(cam.params)}")
     names = [im.name for im in rec.images.values()]
     if len(set(names)) != len(names):

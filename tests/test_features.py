@@ -11,7 +11,7 @@ import pycolmap
 from colporf.cameras import group_cameras, set_freedom
 from colporf.colmap_io import read_matches
 from colporf.config import FeatureConfig
-from colporf.features import dense_database, bundle_adjust, densify
+from colporf.features import bundle_adjust, dense_database, densify
 from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED, tree_hashes
@@ -68,7 +68,7 @@ def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_pat
     assert fixed.cameras[1].params.tolist() == cam_in.params.tolist()
 
 
-def test_an_interrupteddense_database_is_cleaned_of_half_writes(tmp_path: Path):
+def test_an_interrupted_dense_database_is_cleaned_of_half_writes(tmp_path: Path):
     """What a stop between COLMAP's two writes leaves: keypoints without descriptors, matches
     without a verified geometry. Both go, so extraction and matching redo exactly those."""
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
