@@ -12,6 +12,18 @@ import zlib  # noqa: F401  (before any pycolmap import; see below)
 # every later zlib user (PNG writes by matplotlib/Pillow/OpenCV, zlib.compress) then corrupts
 # the heap. Loading libz.so.1 first, through Python's zlib module (RTLD_NOW), binds it to itself.
 
+import signal  # noqa: E402
+import threading  # noqa: E402
+
+import pycolmap as _pycolmap  # noqa: E402,F401
+
+# pycolmap (glog) installs a C-level SIGTERM handler that prints a stack trace with malloc: a
+# SIGTERM that lands inside malloc (while torch loads, say) then deadlocks the process for good
+# (seen in the fuzz campaign). Re-applying Python's own view of the handler (the default, unless
+# the embedding program set one) removes it; colporf refine installs its own for clean stops.
+if threading.current_thread() is threading.main_thread():
+    signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
+
 __version__ = "0.1.0"
 
 logger = logging.getLogger("colporf")
