@@ -19,6 +19,7 @@ import json
 import sys
 import tempfile
 import time
+import traceback
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
@@ -34,13 +35,13 @@ CLASSES = ("model", "database", "images", "arguments")
 
 
 def table(rows: list[dict]) -> str:
-    kinds = ["success", "error", *FAILURES]
+    kinds = ["success", "error", *FAILURES, "harness-error"]
     lines = ["| class | cases | " + " | ".join(kinds) + " |", "|---" * (len(kinds) + 2) + "|"]
     for cls in (*CLASSES, "all"):
         sel = [r for r in rows if cls in ("all", r["cls"])]
         count = Counter(r["kind"] for r in sel)
         lines.append(f"| {cls} | {len(sel)} | " + " | ".join(str(count.get(k, 0)) for k in kinds) + " |")
-    failures = [r for r in rows if r["kind"] in FAILURES]
+    failures = [r for r in rows if r["kind"] not in ("success", "error")]
     lines.append(f"\nfailures: {len(failures)}")
     lines += [f"- {r['cls']} / {r['name']} (seed {r['seed']}): {r['kind']}: {r['detail'][:240]!r}" for r in failures]
     secs = [r["seconds"] for r in rows]
@@ -75,6 +76,9 @@ def main(seeds: int, workers: int, only: str, timeout: float, out_dir: Path, tab
             work = Path(tmp) / f"case{k:04d}"
             try:
                 return asdict(run_case(case, seed, work, timeout))
+            except Exception:  # the harness failed, not colporf: recorded, and the campaign goes on
+                return {"cls": case.cls, "name": case.name, "seed": seed, "kind": "harness-error",
+                        "detail": traceback.format_exc()[-600:], "seconds": 0.0}
             finally:
                 cleanup(work)
 
@@ -84,9 +88,10 @@ def main(seeds: int, workers: int, only: str, timeout: float, out_dir: Path, tab
             rows.append(row)
             with open(log, "a") as f:
                 f.write(json.dumps(row) + "\n")
-            flag = "  <-- FAILURE" if row["kind"] in FAILURES else ""
+            flag = "  <-- FAILURE" if row["kind"] not in ("success", "error") else ""
             click.echo(f"[{n}/{len(jobs)} {time.perf_counter() - t0:6.0f} s] {row['cls']:9s} {row['name'][:40]:40s}"
                        f" seed {row['seed']}: {row['kind']}{flag}")
+            sys.stdout.flush()
     click.echo("\n" + table(rows))
     (out_dir / "table.md").write_text(table(rows) + "\n")
 

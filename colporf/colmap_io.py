@@ -132,6 +132,8 @@ def find_database(sparse_dir: Path, database: Path | None) -> Path:
     for cand in (sparse_dir.parent.parent / "database.db", sparse_dir.parent / "database.db"):
         if cand.is_file():
             return cand
+        if cand.exists():
+            raise ColporfError(f"{cand} is not a file; pass the COLMAP database with --database PATH")
     raise ColporfError(
         f"no database.db found next to {sparse_dir} (looked in ../../ and ../); pass --database PATH"
     )

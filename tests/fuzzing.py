@@ -226,7 +226,8 @@ def flip_database_bytes(p: Path, out: Path, rng: Rng) -> list[str]:
 
 def drop_table(p: Path, out: Path, rng: Rng) -> list[str]:
     with sqlite3.connect(_db(p)) as con:
-        tables = sorted(r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'"))
+        tables = sorted(r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+                        if not r[0].startswith("sqlite_"))
         con.execute(f"DROP TABLE {rng.choice(tables)}")
     return default_argv(p, out)
 
