@@ -94,7 +94,7 @@ def check_images(rec: pycolmap.Reconstruction, images_dir: Path) -> None:
         image = rec.images[image_id]
         path = images_dir / image.name
         if not path.is_file():
-            what = "is not a file" if path.exists() else "is missing from"
+            what = "is not a file in" if path.exists() else "is missing from"
             raise ColporfError(f"image {image.name} (id {image_id}) of the model {what} {images_dir}")
         try:
             with PILImage.open(path) as im:

@@ -27,6 +27,13 @@ def truncated_model(p: Path) -> None:
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
 
 
+def runaway_model_reader(p: Path) -> None:
+    """Cut inside a track: COLMAP's binary reader has no end-of-file check and loops on garbage
+    track lengths (12 GB in two minutes, found by the fuzz campaign); the bounded probe stops it."""
+    f = p / "sparse" / "0" / "points3D.bin"
+    f.write_bytes(f.read_bytes()[:378611])
+
+
 def corrupt_model(p: Path) -> None:
     (p / "sparse" / "0" / "cameras.bin").write_bytes(b"\xff" * 40)
 
@@ -119,6 +126,7 @@ CASES: list[tuple[str, Callable, str]] = [
     ("empty model", empty_model, "holds no COLMAP model"),
     ("truncated model", truncated_model, "cannot read the COLMAP model"),
     ("corrupt model", corrupt_model, "cannot read the COLMAP model"),
+    ("model reader runs away", runaway_model_reader, "COLMAP's reader ran out of memory"),
     ("missing database", missing_database, "no database.db found"),
     ("not a database", not_a_database, "is not an SQLite file"),
     ("foreign sqlite", foreign_sqlite, "is not a COLMAP database"),
