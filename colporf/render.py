@@ -50,7 +50,7 @@ def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: Te
                 conf: RenderConfig, gen: torch.Generator) -> RayBatch:
     """``conf.rays`` random stored pixels from ``conf.images_per_batch`` random images."""
     dev = scene.rgb.device
-    n_img = min(conf.images_per_batch, scene.num_images)
+    n_img = min(conf.images_per_batch, scene.num_images, conf.rays)  # at least one ray per image drawn
     images = torch.randperm(scene.num_images, generator=gen, device=dev)[:n_img]
     image = images.repeat_interleave(conf.rays // n_img)
     size = scene.pix_size[image]

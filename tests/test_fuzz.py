@@ -18,7 +18,7 @@ SAMPLE = [  # (case name, seed): each class, errors and successes, fast and dens
     ("inliers_out_of_range", 0), ("locked_database", 0), ("database_in_wal_mode", 0),
     ("cmyk_jpeg", 0), ("exif_rotated_jpeg", 0), ("sixteen_bit_png", 0), ("zero_byte_image", 0),
     ("awkward_names", 0), ("--device tpu", 0), ("--set render.rays below-low", 0), ("--set 'nosuch.key=1'", 0),
-    ("output is the images folder", 0), ("--set render.samples at-low", 0), ("--database is an image", 0),
+    ("output is the images folder", 0), ("--set render.rays at-low", 0), ("--database is an image", 0),
 ]
 
 
