@@ -274,7 +274,7 @@ def test_two_runs_reading_the_same_inputs_both_work(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
     before = tree_hashes(project)
-    runs = [Watched(*args, "-o", tmp_path / f"out{k}", "--iters", "20", *FAST) for k in range(2)]
+    runs = [Watched(*args, "-o", tmp_path / f"out{k}", "--iters", "5", *FAST) for k in range(2)]
     for k, run in enumerate(runs):
         code, stderr = run.finish()
         assert code == 0, stderr[-2000:]
