@@ -31,8 +31,8 @@ import pycolmap
 from PIL import Image
 
 from colporf.config import BOUNDS, RefineConfig
+from conftest import copy_project
 
-BUNDLED = Path(__file__).resolve().parents[1] / "examples" / "scene"
 COLPORF = Path(sys.executable).with_name("colporf")
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 # a short run: the point is how colporf meets its input, not the refinement
@@ -68,14 +68,6 @@ class Outcome:
 
 def default_argv(p: Path, out: Path, *extra: str) -> list[str]:
     return [str(p / "sparse" / "0"), str(p / "images"), "-o", str(out), *BUDGET, *extra]
-
-
-def copy_bundled(dst: Path) -> Path:
-    dst.mkdir(parents=True)
-    shutil.copyfile(BUNDLED / "database.db", dst / "database.db")
-    shutil.copytree(BUNDLED / "images", dst / "images")
-    shutil.copytree(BUNDLED / "sparse", dst / "sparse")
-    return dst
 
 
 # ---- model ---------------------------------------------------------------------------------
@@ -586,7 +578,7 @@ def _valid_output(out: Path, project: Path) -> str:
 def run_case(case: Case, seed: int, work: Path, timeout: float = 300) -> Outcome:
     """Mutate a fresh copy of the bundled project in ``work``, run, judge, clean up."""
     work.mkdir(parents=True)
-    project, out = copy_bundled(work / "project"), work / "out"
+    project, out = copy_project(work / "project"), work / "out"
     t0 = time.perf_counter()
     _held.processes = []
     try:
