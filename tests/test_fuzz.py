@@ -7,7 +7,6 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-
 from fuzzing import FAILURES, all_cases, cleanup, run_case
 
 SAMPLE = [  # (case name, seed): each class, errors and successes, fast and dense runs
