@@ -2,7 +2,7 @@
 """How fast `colporf refine` stops on SIGINT / SIGTERM, at each stage (issue 10: "within a few seconds").
 
     python benchmarks/stops.py                       # the bundled scene
-    python benchmarks/stops.py --capture tank        # a real capture (../shared/data/real)
+    python benchmarks/stops.py --capture tank --stages 2 --signals SIGTERM   # a real capture's BA
 
 For each stage a fresh run is started (with -v, so its log shows where it is), the signal is sent
 as soon as the log line that opens the stage appears, and the time from the signal to the exit is
@@ -42,7 +42,8 @@ def folder_size(path: Path) -> int:
 @click.command()
 @click.option("--capture", default="", help="A real capture of benchmarks/real.py (default: the bundled scene).")
 @click.option("--signals", default="SIGINT,SIGTERM", show_default=True)
-def main(capture: str, signals: str) -> None:
+@click.option("--stages", default="", help="Comma list of stage numbers (1-4) to run; default all.")
+def main(capture: str, signals: str, stages: str) -> None:
     if capture:
         model, images, database = (REAL / p for p in CAPTURES[capture])
     else:
@@ -51,7 +52,8 @@ def main(capture: str, signals: str) -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="colporf-stops-") as tmp:
         out = Path(tmp) / "out"
-        for stage, marker in STAGES:
+        chosen = [STAGES[int(k) - 1] for k in stages.split(",")] if stages else STAGES
+        for stage, marker in chosen:
             for name in signals.split(","):
                 signum = signal.Signals[name]
                 run = Watched(model, images, "-o", out, "--database", database, "--set", "checkpoint_every=5", "-v")
