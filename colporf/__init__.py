@@ -21,8 +21,9 @@ import pycolmap as _pycolmap  # noqa: E402,F401
 # SIGTERM that lands inside malloc (while torch loads, say) then deadlocks the process for good
 # (seen in the fuzz campaign). Re-applying Python's own view of the handler (the default, unless
 # the embedding program set one) removes it; colporf refine installs its own for clean stops.
-if threading.current_thread() is threading.main_thread():
-    signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
+_handler = signal.getsignal(signal.SIGTERM)  # None: one set outside Python, left alone
+if _handler is not None and threading.current_thread() is threading.main_thread():
+    signal.signal(signal.SIGTERM, _handler)
 
 __version__ = "0.1.0"
 
