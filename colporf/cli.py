@@ -1,4 +1,4 @@
-"""Command line: ``colporf refine``, ``colporf evaluate`` and ``colporf mesh``. Options -> config -> library call."""
+"""Command line: ``colporf refine``, ``evaluate``, ``mesh`` and ``export``. Options -> config -> library call."""
 
 from __future__ import annotations
 
@@ -162,5 +162,32 @@ def mesh(out_dir: Path, resolution: int, quiet: bool, verbose: bool) -> None:
         res = write_mesh(out_dir, resolution)
         click.echo(f"colporf: mesh written to {res.ply} ({res.vertices} vertices, {res.triangles} triangles; "
                    f"preview: {res.png}) in {res.seconds:.1f} s")
+
+    run_guarded(job, verbose)
+
+
+@main.command()
+@click.argument("model", type=PathArg)
+@click.argument("images_dir", type=PathArg)
+@click.option("-o", "--output", "out_dir", type=PathArg, required=True, help="Folder for the exported files.")
+@click.option("--format", "fmt", type=click.Choice(["neus", "nerfstudio", "instant-ngp"]), required=True,
+              help="neus: cameras_sphere.npz + undistorted images; nerfstudio / instant-ngp: transforms.json.")
+@click.option("--undistort", is_flag=True,
+              help="Undistorted images with pinhole cameras (COLMAP's undistorter; always for neus).")
+@click.option("--overwrite", is_flag=True, help="Replace OUT_DIR if it exists (only once the new one is complete).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
+def export(model: Path, images_dir: Path, out_dir: Path, fmt: str, undistort: bool, overwrite: bool, quiet: bool,
+           verbose: bool) -> None:
+    """Write the cameras of MODEL (a refined output or any COLMAP model; images in IMAGES_DIR) for
+    NeuS-family tools, nerfstudio or instant-ngp."""
+    setup_logging(quiet, verbose)
+
+    def job() -> None:
+        from .export import export as export_model
+
+        res = export_model(model, images_dir, out_dir, fmt, undistort, overwrite, show_progress=not quiet)
+        click.echo(f"colporf: {res.images} images exported for {res.fmt} to {res.out_dir}"
+                   f"{' (undistorted)' if res.undistorted else ''}")
 
     run_guarded(job, verbose)

@@ -16,7 +16,6 @@ import dataclasses
 import json
 import pickle
 import shutil
-import signal
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .features import FeatureResult, adjust, densify
 from .model import PoRFModel
 from .report import make_report, plot_report
-from .rundir import Interrupted, RunDir, StopSignals, atomic_write, fingerprint, torch_save
+from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
 from .scene import Scene, build_scene
 from .trainer import TrainResult, train
 from .workspace import Workspace, build_workspace, to_user_names
@@ -48,13 +47,6 @@ def pick_device(name: str) -> torch.device:
     if name not in ("cpu", "cuda"):
         raise ColporfError(f"unknown device {name!r} (auto, cpu or cuda)")
     return torch.device(name)
-
-
-def check_overlap(out: Path, inputs: list[Path]) -> None:
-    for p in inputs:
-        r, o = p.resolve(), out.resolve()
-        if r == o or o in r.parents or r in o.parents:
-            raise ColporfError(f"output {out} overlaps the input {p}; choose another folder")
 
 
 def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence | None = None) -> bool:
@@ -215,43 +207,13 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
     device = pick_device(conf.device)
-    run = RunDir(out_dir)
-    with StopSignals() as stop:
-        run.acquire()
-        try:
-            if out_dir.exists() and not overwrite:
-                raise ColporfError(f"output {out_dir} already exists (use --overwrite to replace it)")
-            settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
-            names = [rec.images[i].name for i in rec.reg_image_ids()]
-            resumed = run.prepare(fingerprint(settings, device.type, sparse_dir, images_dir, database, names), resume)
-            final = _refine(conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed)
-            run.publish(stop)
-        except (Interrupted, KeyboardInterrupt) as e:
-            kept = run.close(keep_checkpoints=True)
-            raise Interrupted(getattr(e, "signum", signal.SIGINT), f"{out_dir} was not written; " + (
-                f"kept for --resume (in {run.root}): {kept}" if kept else "nothing was kept")) from None
-        except BaseException as e:
-            full = isinstance(e, Exception) and disk_full(run.root)  # whatever hit it (COLMAP, SQLite, torch), and
-            run.close(keep_checkpoints=False)  # however it said so (a failed triangulation, a torn file)
-            if full:
-                reason = str(e).strip().splitlines()[-1][:120] if str(e).strip() else type(e).__name__
-                raise ColporfError(f"no space left on the device of {out_dir.parent} ({reason}); nothing was"
-                                   " written") from None
-            if isinstance(e, OSError):
-                raise ColporfError(f"{e.strerror or e}: {e.filename or out_dir}; nothing was written") from None
-            raise
-        run.close(keep_checkpoints=False)
+    settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
+    final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
+        conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed), resume)
     logger.info("wrote %s", out_dir)
     return final
-
-
-def disk_full(path: Path, margin: int = 1 << 20) -> bool:
-    """Whether the file system of ``path`` has (almost) no space left: COLMAP reports a full disk
-    as a plain write or SQLite failure."""
-    try:
-        return shutil.disk_usage(path).free < margin
-    except OSError:
-        return False
 
 
 def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_dir: Path, database: Path,

@@ -32,10 +32,10 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from . import ColporfError, __version__, logger
 
@@ -305,3 +305,56 @@ def _remove(p: Path) -> None:
         except OSError as e:
             if e.errno != errno.ENOENT:
                 raise
+
+
+T = TypeVar("T")
+
+
+def check_overlap(out: Path, inputs: list[Path]) -> None:
+    """An output inside an input (or around it) would be written into what is being read."""
+    for p in inputs:
+        r, o = p.resolve(), out.resolve()
+        if r == o or o in r.parents or r in o.parents:
+            raise ColporfError(f"output {out} overlaps the input {p}; choose another folder")
+
+
+def disk_full(path: Path, margin: int = 1 << 20) -> bool:
+    """Whether the file system of ``path`` has (almost) no space left: COLMAP reports a full disk
+    as a plain write or SQLite failure."""
+    try:
+        return shutil.disk_usage(path).free < margin
+    except OSError:
+        return False
+
+
+def produce(out_dir: Path, overwrite: bool, fp: dict, build: Callable[[RunDir, StopSignals, bool], T],
+            resume: bool = False) -> T:
+    """Write ``out_dir`` whole or not at all: ``build(run, stop, resumed)`` assembles it in
+    ``run.staging`` (and may keep checkpoints in the run folder), then it is moved into place.
+
+    A stop (SIGINT/SIGTERM) raises :class:`Interrupted` saying what was kept for ``resume``; any
+    error removes the run folder, and a full disk or an unwritable output becomes one line."""
+    run = RunDir(out_dir)
+    with StopSignals() as stop:
+        run.acquire()
+        try:
+            if out_dir.exists() and not overwrite:
+                raise ColporfError(f"output {out_dir} already exists (use --overwrite to replace it)")
+            result = build(run, stop, run.prepare(fp, resume))
+            run.publish(stop)
+        except (Interrupted, KeyboardInterrupt) as e:
+            kept = run.close(keep_checkpoints=True)
+            raise Interrupted(getattr(e, "signum", signal.SIGINT), f"{out_dir} was not written; " + (
+                f"kept for --resume (in {run.root}): {kept}" if kept else "nothing was kept")) from None
+        except BaseException as e:
+            full = isinstance(e, Exception) and disk_full(run.root)  # whatever hit it (COLMAP, SQLite, torch), and
+            run.close(keep_checkpoints=False)  # however it said so (a failed triangulation, a torn file)
+            if full:
+                reason = str(e).strip().splitlines()[-1][:120] if str(e).strip() else type(e).__name__
+                raise ColporfError(f"no space left on the device of {out_dir.parent} ({reason}); nothing was"
+                                   " written") from None
+            if isinstance(e, OSError):
+                raise ColporfError(f"{e.strerror or e}: {e.filename or out_dir}; nothing was written") from None
+            raise
+        run.close(keep_checkpoints=False)
+    return result
