@@ -1,10 +1,10 @@
 """colporf export: a COLMAP model's cameras in the files that neural reconstruction tools read.
 
 - ``neus``: the IDR/NeuS/PoRF layout: ``cameras_sphere.npz`` (``world_mat_i`` = K [R|t],
-  ``scale_mat_i`` maps the unit sphere of interest to the world), ``image/000000.png ...`` undistorted
-  by COLMAP's undistorter and cropped to one size (those loaders stack the images), white ``mask/``
-  images (their loaders require masks; train without them), and ``cameras.json`` naming each index.
-  Their rays go through integer pixel coordinates, so K's principal point is COLMAP's minus 0.5.
+  ``scale_mat_i`` maps the unit sphere of interest to the world), ``image/000000.png ...``
+  undistorted and of one size (those loaders stack the images), ``mask/`` (white where an
+  undistorted pixel has a source pixel, black where it has none), and ``cameras.json`` naming each
+  index. Their rays go through integer pixel coordinates, so K's principal point is COLMAP's - 0.5.
 - ``nerfstudio``: ``transforms.json`` as nerfstudio's COLMAP converter writes it (OpenGL camera axes
   in the world ``applied_transform`` maps COLMAP's to, OPENCV/OPENCV_FISHEYE parameters, per frame
   where the cameras differ) and ``sparse_pc.ply`` (the 3D points in that world, for splatfacto).
@@ -12,16 +12,20 @@
   is +z, centred on the sphere of interest and scaled to radius 1, with ``scale``/``offset`` putting
   that sphere in instant-ngp's unit cube and ``aabb_scale`` reaching past the cameras.
 
-Images are referenced by relative paths: the user's own images when the cameras are kept with
-their distortion, ``images/`` (or ``image/``) in the export when undistorted (``--undistort``, always
-for ``neus``). The model and the images are only read.
+Undistortion (always for ``neus``, ``--undistort`` for the others) resamples each photo into its own
+camera without the distortion: same focal lengths, principal point and size. COLMAP's undistorter
+(image_undistorter) instead gives every camera its own crop and size, which one-size loaders cannot
+stack, and on over-fitted per-image distortions makes crops like 128x96 of a 640x480 photo
+(measured on a real capture); pixels without a source are masked here instead.
+
+Images are referenced by relative paths: the user's own images when the cameras keep their
+distortion, the export's ``images/`` when undistorted. The model and the images are only read.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,10 +35,11 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
+from .cameras import checked_unprojection
 from .colmap_io import read_model
-from .rundir import StopSignals, check_overlap, produce
+from .rundir import RunDir, StopSignals, check_overlap, produce
 from .scene import Normalisation, fit_normalisation
-from .workspace import check_images, registered_ids, safe_name
+from .workspace import check_images, registered_ids
 
 FORMATS = ("neus", "nerfstudio", "instant-ngp")
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0])  # camera axes: OpenCV (x right, y down, z forward) -> OpenGL
@@ -42,7 +47,7 @@ GL_FROM_CV = np.diag([1.0, -1.0, -1.0])  # camera axes: OpenCV (x right, y down,
 NERFSTUDIO_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 NGP_SCALE = 0.5  # instant-ngp: x_ngp = x * scale + offset; the unit sphere then fills its unit cube
 MAX_CROP = 0.1  # neus: images of different sizes are cropped to one size, losing at most this much
-CHUNK = 8  # images per undistorter call: a progress step, and the latency of a stop
+READ = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION  # the pixels COLMAP's cameras refer to
 
 
 @dataclass(frozen=True)
@@ -52,7 +57,9 @@ class View:
     image_id: int
     name: str  # the model's image name
     file: str  # relative to the export folder
-    camera: pycolmap.Camera  # the exported pixels' camera (undistorted: PINHOLE, cropped for neus)
+    source: Path  # the user's photo
+    source_camera: pycolmap.Camera  # the model's camera of it
+    camera: pycolmap.Camera  # the exported pixels' camera (PINHOLE when undistorted)
     cam_from_world: np.ndarray  # [3 x 4], OpenCV axes
 
 
@@ -123,89 +130,110 @@ def sphere_of_interest(rec: pycolmap.Reconstruction, ids: list[int]) -> Normalis
     return fit_normalisation(points, centres)
 
 
-def undistort(rec: pycolmap.Reconstruction, ids: list[int], images_dir: Path, work: Path,
-              show_progress: bool) -> tuple[dict[int, pycolmap.Camera], dict[int, Path]]:
-    """Undistorted (PINHOLE) cameras and images, by COLMAP's own undistorter with the options
-    ``colmap image_undistorter`` uses for MVS. Runs on safe names (spaces, sub-folders and non-ASCII
-    characters never reach COLMAP). Returns the camera per camera id and the image file per image id."""
-    model, links, out = work / "model", work / "images", work / "undistorted"
-    model.mkdir(parents=True)
-    links.mkdir()
-    safe = pycolmap.Reconstruction(rec)
-    for i in ids:
-        safe.images[i].name = safe_name(i, rec.images[i].name)
-        os.symlink((images_dir / rec.images[i].name).resolve(), links / safe.images[i].name)
-    safe.write_binary(str(model))
-    opts = pycolmap.UndistortCameraOptions()
-    names = [safe.images[i].name for i in ids]
-    chunks = [names[k:k + CHUNK] for k in range(0, len(names), CHUNK)]
-    for chunk in tqdm(chunks, desc="undistorting images", unit="chunk", disable=not show_progress,
-                      dynamic_ncols=True):
-        try:
-            pycolmap.undistort_images(str(out), str(model), str(links), image_names=chunk, undistort_options=opts)
-        except Exception as e:
-            reason = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-            raise ColporfError(f"COLMAP's undistorter failed: {reason}") from None
-    files = {i: out / "images" / safe.images[i].name for i in ids}
-    missing = [rec.images[i].name for i in ids if not files[i].is_file()]
-    if missing:
-        raise ColporfError(f"COLMAP's undistorter wrote no image for {missing[0]} (and {len(missing) - 1} more)"
-                           if len(missing) > 1 else f"COLMAP's undistorter wrote no image for {missing[0]}")
-    cams = {cid: pycolmap.undistort_camera(opts, rec.cameras[cid]) for cid in {rec.images[i].camera_id for i in ids}}
-    return cams, files
+def pinhole(cam: pycolmap.Camera) -> pycolmap.Camera:
+    """The camera without its distortion: same focal lengths, principal point and size."""
+    out = pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
+                          params=[cam.focal_length_x, cam.focal_length_y, cam.principal_point_x, cam.principal_point_y])
+    out.camera_id = cam.camera_id
+    return out
 
 
-def common_crop(sizes: dict[int, tuple[int, int]]) -> tuple[int, int]:
+def undistort_image(cam: pycolmap.Camera, img: np.ndarray, rows: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """``img`` resampled (bilinear) into :func:`pinhole` of ``cam``, and the mask of the pixels that
+    have a source: inside the photo and on the branch of the distortion that COLMAP's model
+    inverts uniquely (an over-fitted distortion folds over near the corners; the rays beyond the
+    fold would pick up pixels of other rays). Camera maths by pycolmap, for any model."""
+    pin = pinhole(cam)
+    h, w = img.shape[:2]
+    map_xy = np.empty((h, w, 2), np.float32)
+    valid = np.empty((h, w), bool)
+    for r0 in range(0, h, rows):  # bounded memory for large photos
+        vv, uu = np.mgrid[r0:min(h, r0 + rows), 0:w] + 0.5
+        u = np.stack([uu.ravel(), vv.ravel()], 1)
+        x = pin.cam_from_img(u)
+        with np.errstate(invalid="ignore", over="ignore"):
+            p = cam.img_from_cam(np.concatenate([x, np.ones((len(x), 1))], 1), check_cheirality=False)
+        ok = np.all(np.isfinite(p), 1) & np.all((p >= 0) & (p <= [cam.width, cam.height]), 1)
+        back, unique = checked_unprojection(cam, np.where(ok[:, None], p, 0.0))
+        with np.errstate(invalid="ignore", over="ignore"):
+            ok &= unique & (np.linalg.norm(pin.img_from_cam(np.concatenate([back, np.ones((len(x), 1))], 1),
+                                                            check_cheirality=False) - u, axis=1) < 0.05)
+        map_xy[r0:r0 + rows] = np.where(ok[:, None], p - 0.5, -1.0).reshape(-1, w, 2)  # cv2: pixel centres
+        valid[r0:r0 + rows] = ok.reshape(-1, w)
+    out = cv2.remap(img, map_xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out[~valid] = 0
+    return out, valid
+
+
+def common_crop(sizes: list[tuple[int, int]]) -> tuple[int, int]:
     """One (width, height) for images of (nearly) one size: NeuS-family loaders stack them."""
-    w, h = min(s[0] for s in sizes.values()), min(s[1] for s in sizes.values())
-    big = max(sizes.values(), key=lambda s: s[0] * s[1])
-    if w < (1 - MAX_CROP) * max(s[0] for s in sizes.values()) or h < (1 - MAX_CROP) * max(s[1] for s in sizes.values()):
-        shown = ", ".join(f"{a}x{b}" for a, b in sorted(set(sizes.values()))[:4])
-        raise ColporfError(f"the undistorted images come in sizes too different for one NeuS image size ({shown});"
-                           " NeuS-family loaders need one size: export the portrait and landscape images"
-                           " separately, or use --format nerfstudio")
-    if (w, h) != big:
-        logger.info("undistorted images cropped to one size, %dx%d (largest %dx%d)", w, h, *big)
+    w, h = min(s[0] for s in sizes), min(s[1] for s in sizes)
+    if w < (1 - MAX_CROP) * max(s[0] for s in sizes) or h < (1 - MAX_CROP) * max(s[1] for s in sizes):
+        shown = ", ".join(f"{a}x{b}" for a, b in sorted(set(sizes))[:4])
+        raise ColporfError(f"the images come in sizes too different for one image size ({shown}; portrait and"
+                           " landscape?), and NeuS-family loaders stack them into one array: export a model of"
+                           " each size separately, or use --format nerfstudio")
+    if len(set(sizes)) > 1:
+        logger.info("images centre-cropped to one size, %dx%d", w, h)
     return w, h
 
 
-def write_neus(views: list[View], files: dict[int, Path], rec: pycolmap.Reconstruction, dst: Path,
-               show_progress: bool) -> None:
+def read_photo(view: View) -> np.ndarray:
+    img = cv2.imread(str(view.source), READ)
+    if img is None:
+        raise ColporfError(f"cannot decode image {view.source}")
+    return img
+
+
+def write_image(path: Path, pixels: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), pixels, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        raise OSError(f"cannot write {path}")
+
+
+def write_neus(views: list[View], rec: pycolmap.Reconstruction, dst: Path, show_progress: bool) -> None:
     """``cameras_sphere.npz``, ``image/``, ``mask/``, ``cameras.json`` (see the module docstring)."""
     norm = sphere_of_interest(rec, [v.image_id for v in views])
     scale_mat = np.diag([norm.scale] * 3 + [1.0])
     scale_mat[:3, 3] = norm.centre
-    w, h = common_crop({v.image_id: (v.camera.width, v.camera.height) for v in views})
-    (dst / "image").mkdir()
-    (dst / "mask").mkdir()
-    mask = np.full((h, w), 255, np.uint8)
+    w, h = common_crop([(v.camera.width, v.camera.height) for v in views])
     mats: dict[str, np.ndarray] = {}
     index = []
-    for k, v in enumerate(tqdm(views, desc="writing images", disable=not show_progress, dynamic_ncols=True)):
+    for k, v in enumerate(tqdm(views, desc="undistorting images", disable=not show_progress, dynamic_ncols=True)):
         ox, oy = (v.camera.width - w) // 2, (v.camera.height - h) // 2
-        img = cv2.imread(str(files[v.image_id]), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise ColporfError(f"cannot read the undistorted image of {v.name}")
-        for folder, pixels in (("image", img[oy:oy + h, ox:ox + w]), ("mask", mask)):
-            if not cv2.imwrite(str(dst / folder / f"{k:06d}.png"), pixels):
-                raise OSError(f"cannot write {dst / folder / f'{k:06d}.png'}")
+        img, valid = undistort_image(v.source_camera, read_photo(v))
+        write_image(dst / "image" / f"{k:06d}.png", img[oy:oy + h, ox:ox + w])
+        write_image(dst / "mask" / f"{k:06d}.png", 255 * valid[oy:oy + h, ox:ox + w].astype(np.uint8))
         K = np.eye(4)
         K[0, 0], K[1, 1] = v.camera.focal_length_x, v.camera.focal_length_y
         K[0, 2] = v.camera.principal_point_x - 0.5 - ox  # integer pixel coordinates are pixel centres
         K[1, 2] = v.camera.principal_point_y - 0.5 - oy
         Rt = np.eye(4)
         Rt[:3] = v.cam_from_world
-        world = K @ Rt
-        for key, m in (("camera_mat", K), ("world_mat", world), ("scale_mat", scale_mat)):
+        for key, m in (("camera_mat", K), ("world_mat", K @ Rt), ("scale_mat", scale_mat)):
             mats[f"{key}_{k}"], mats[f"{key}_inv_{k}"] = m, np.linalg.inv(m)
-        index.append({"index": k, "file": f"image/{k:06d}.png", "name": v.name, "image_id": v.image_id})
+        index.append({"index": k, "file": f"image/{k:06d}.png", "name": v.name, "image_id": v.image_id,
+                      "valid_fraction": round(float(valid.mean()), 4)})
     np.savez(dst / "cameras_sphere.npz", **mats)
     (dst / "cameras.json").write_text(json.dumps({"size": [w, h], "frames": index}, indent=1))
 
 
-def transforms(views: list[View], world: np.ndarray, fisheye_ok: bool, k3_ok: bool) -> dict:
+def write_undistorted(views: list[View], dst: Path, show_progress: bool) -> dict[int, str]:
+    """``images/NAME`` undistorted and ``masks/NAME.png`` for the transforms.json formats; returns
+    each frame's mask path."""
+    masks = {}
+    for v in tqdm(views, desc="undistorting images", disable=not show_progress, dynamic_ncols=True):
+        img, valid = undistort_image(v.source_camera, read_photo(v))
+        write_image(dst / v.file, img)
+        masks[v.image_id] = f"masks/{v.name}.png"
+        write_image(dst / masks[v.image_id], 255 * valid.astype(np.uint8))
+    return masks
+
+
+def transforms(views: list[View], world: np.ndarray, masks: dict[int, str], fisheye_ok: bool, k3_ok: bool) -> dict:
     """The nerfstudio-style ``transforms.json`` body for cameras in ``world`` ([4 x 4] similarity
-    from COLMAP's world): intrinsics at the top where every frame shares them, else per frame."""
+    from COLMAP's world): intrinsics at the top where every frame shares them, else per frame;
+    ``mask_path`` per frame where ``masks`` has one (nerfstudio ignores the black pixels)."""
     params = {v.image_id: opencv_params(v.camera, fisheye_ok, k3_ok) for v in views}
     models = {m for m, _ in params.values()}
     if len(models) > 1:
@@ -218,6 +246,8 @@ def transforms(views: list[View], world: np.ndarray, fisheye_ok: bool, k3_ok: bo
         c2w = world @ c2w_opengl(v.cam_from_world)
         c2w[:3, :3] /= s  # a rotation again: the scale belongs to the positions only
         frame = {"file_path": v.file, "transform_matrix": c2w.tolist(), "colmap_im_id": v.image_id}
+        if v.image_id in masks:
+            frame["mask_path"] = masks[v.image_id]
         frames.append(frame if shared else {**frame, **params[v.image_id][1]})
     out: dict = {"camera_model": models.pop()}
     if shared:
@@ -284,41 +314,33 @@ def export(model_dir: Path, images_dir: Path, out_dir: Path, fmt: str, undistort
     fp = {"export": fmt, "undistorted": undistorted, "model": str(model_dir.resolve()),
           "images": str(images_dir.resolve())}
 
-    def build(run, stop: StopSignals, _resumed: bool) -> ExportResult:
-        dst = run.staging
-        if undistorted:
-            cams, files = undistort(rec, ids, images_dir, run.work, show_progress)
-        else:
-            cams = {cid: rec.cameras[cid] for cid in {rec.images[i].camera_id for i in ids}}
-            files = {i: images_dir / rec.images[i].name for i in ids}
-        views = []
+    def build(run: RunDir, stop: StopSignals, _resumed: bool) -> ExportResult:
+        dst, views = run.staging, []
         for i in ids:
-            image = rec.images[i]
+            image, cam = rec.images[i], rec.cameras[rec.images[i].camera_id]
             file = (f"images/{image.name}" if undistorted else
                     Path(os.path.relpath(os.path.abspath(images_dir / image.name), os.path.abspath(out_dir))).as_posix())
-            views.append(View(i, image.name, file, cams[image.camera_id], image.cam_from_world().matrix()))
+            views.append(View(i, image.name, file, images_dir / image.name, cam, pinhole(cam) if undistorted else cam,
+                              image.cam_from_world().matrix()))
         if fmt == "neus":
-            write_neus(views, files, rec, dst, show_progress)
-        else:
-            if undistorted:
-                for v in views:
-                    (dst / v.file).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.move(files[v.image_id], dst / v.file)
+            write_neus(views, rec, dst, show_progress)
+            return ExportResult(out_dir, fmt, len(views), undistorted)
+        masks = write_undistorted(views, dst, show_progress) if undistorted else {}
+        if fmt == "nerfstudio":
             world = np.eye(4)
-            if fmt == "nerfstudio":
-                world[:3, :3] = NERFSTUDIO_WORLD
-                body = transforms(views, world, fisheye_ok=True, k3_ok=True)
-                write_ply_points(rec, world, dst / "sparse_pc.ply")
-                body["ply_file_path"] = "sparse_pc.ply"
-            else:
-                world = ngp_world(views, sphere_of_interest(rec, ids))
-                body = transforms(views, world, fisheye_ok=False, k3_ok=False)
-                del body["camera_model"]  # instant-ngp reads the OPENCV parameters directly
-                if "fl_x" in body:
-                    body["camera_angle_x"] = float(2 * np.arctan(body["w"] / (2 * body["fl_x"])))
-                    body["camera_angle_y"] = float(2 * np.arctan(body["h"] / (2 * body["fl_y"])))
-                body.update(aabb_scale=aabb_scale(views, world), scale=NGP_SCALE, offset=[0.5, 0.5, 0.5])
-            (dst / "transforms.json").write_text(json.dumps(body, indent=2))
+            world[:3, :3] = NERFSTUDIO_WORLD
+            body = transforms(views, world, masks, fisheye_ok=True, k3_ok=True)
+            write_ply_points(rec, world, dst / "sparse_pc.ply")
+            body["ply_file_path"] = "sparse_pc.ply"
+        else:
+            world = ngp_world(views, sphere_of_interest(rec, ids))
+            body = transforms(views, world, masks, fisheye_ok=False, k3_ok=False)
+            del body["camera_model"]  # instant-ngp reads the OPENCV parameters directly
+            if "fl_x" in body:
+                body["camera_angle_x"] = float(2 * np.arctan(body["w"] / (2 * body["fl_x"])))
+                body["camera_angle_y"] = float(2 * np.arctan(body["h"] / (2 * body["fl_y"])))
+            body.update(aabb_scale=aabb_scale(views, world), scale=NGP_SCALE, offset=[0.5, 0.5, 0.5])
+        (dst / "transforms.json").write_text(json.dumps(body, indent=2))
         return ExportResult(out_dir, fmt, len(views), undistorted)
 
     result = produce(out_dir, overwrite, fp, build)

@@ -31,7 +31,7 @@ from .cameras import (CameraGroup, apply_groups, group_cameras, image_observatio
                       invertible_fraction, regrouped, set_freedom)
 from .config import FeatureConfig
 from .workspace import Workspace, registered_ids
-from .writer import align_centres, native_stderr_to, triangulate
+from .writer import align_centres, check_finite, native_stderr_to, triangulate
 
 MAX_FOCAL_CHANGE = 0.05  # the stage may move a camera's focal length by this fraction of where it started ...
 MAX_PP_CHANGE = 0.02  # ... and its principal point by this fraction of the image diagonal
@@ -224,6 +224,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     logger.info("triangulation with the input poses: %d points, %d observations", tri.num_points3D(),
                 observations(tri))
     if not conf.bundle_adjust:
+        check_finite(tri, "the feature stage")
         return FeatureResult(tri, database, groups, history)
     if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
@@ -245,4 +246,5 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
         if grown < 1.02 * seen:
             break
     rounds.close()
+    check_finite(tri, "the feature stage")  # a NaN never reaches the joint stage or a written model
     return FeatureResult(tri, database, groups, history)

@@ -70,7 +70,6 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     f = conf.features
     dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
     feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
-    check_finite(feat.rec, "the feature stage")
     if not f.bundle_adjust:
         return feat, feat.rec, ev_in
     ev = evidence(feat.rec, ws, log)
@@ -78,7 +77,6 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
         logger.info("feature stage again with every COLMAP camera on its own")
         feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress, share=False)
-        check_finite(feat.rec, "the feature stage")
         ev = evidence(feat.rec, ws, log)
         kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
     return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)

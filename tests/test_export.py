@@ -88,12 +88,6 @@ def neus_project(K: np.ndarray, pose: np.ndarray, scale: np.ndarray, xyz: np.nda
     return uv[:, :2] / uv[:, 2:]
 
 
-def undistorter_cameras(model: Path, images: Path, tmp: Path) -> pycolmap.Reconstruction:
-    """What COLMAP's own undistorter (image_undistorter) writes as the undistorted model."""
-    pycolmap.undistort_images(str(tmp), str(model), str(images))
-    return pycolmap.Reconstruction(str(tmp / "sparse"))
-
-
 def export(model: Path, images: Path, out: Path, fmt: str, *extra: str) -> None:
     res = run_cli("export", str(model), str(images), "-o", str(out), "--format", fmt, "-q", *extra)
     assert res.exit_code == 0, res.stderr
@@ -112,25 +106,28 @@ def check_transforms(out: Path, rec: pycolmap.Reconstruction) -> tuple[dict, flo
     return meta, worst
 
 
-def check_neus(out: Path, rec: pycolmap.Reconstruction, undistorted: pycolmap.Reconstruction) -> float:
-    """Max difference (px) of the NeuS cameras' projections against the undistorted model's, in the
-    exported (cropped) images."""
+def check_neus(out: Path, rec: pycolmap.Reconstruction) -> float:
+    """Max difference (px) of the NeuS cameras' projections against COLMAP's camera without its
+    distortion (what the images were undistorted into), in the exported (cropped) images."""
     index = json.loads((out / "cameras.json").read_text())
     w, h = index["size"]
     cams = neus_cameras(out / "cameras_sphere.npz")
     assert len(cams) == len(index["frames"]) == rec.num_reg_images()
-    by_name = {im.name: im for im in undistorted.images.values()}
+    by_name = {im.name: im for im in rec.images.values()}
     worst = 0.0
     for (K, pose, scale), frame in zip(cams, index["frames"]):
         img = cv2.imread(str(out / frame["file"]))
         assert img.shape[:2] == (h, w)
-        assert cv2.imread(str(out / "mask" / Path(frame["file"]).name)).min() == 255
+        mask = cv2.imread(str(out / "mask" / Path(frame["file"]).name), cv2.IMREAD_GRAYSCALE)
+        assert mask.shape == (h, w) and set(np.unique(mask)) <= {0, 255} and (mask == 255).mean() > 0.9
         image = by_name[frame["name"]]
-        cam = undistorted.cameras[image.camera_id]
+        c = rec.cameras[image.camera_id]
+        pin = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height, params=[
+            c.focal_length_x, c.focal_length_y, c.principal_point_x, c.principal_point_y])
         xyz, _ = colmap_projections(rec, image.image_id)
         x_cam = xyz @ image.cam_from_world().rotation.matrix().T + image.cam_from_world().translation
-        crop = np.array([(cam.width - w) // 2, (cam.height - h) // 2])
-        expected = cam.img_from_cam(x_cam) - 0.5 - crop  # COLMAP's pixel corners -> NeuS's pixel centres
+        crop = np.array([(c.width - w) // 2, (c.height - h) // 2])
+        expected = pin.img_from_cam(x_cam) - 0.5 - crop  # COLMAP's pixel corners -> NeuS's pixel centres
         worst = max(worst, float(np.abs(neus_project(K, pose, scale, xyz) - expected).max()))
     return worst
 
@@ -143,6 +140,7 @@ def test_bundled_scene_round_trips(tmp_path: Path):
     for fmt in ("nerfstudio", "instant-ngp"):
         export(model, images, tmp_path / fmt, fmt)
         meta, worst = check_transforms(tmp_path / fmt, rec)
+        print(f"bundled {fmt}: max reprojection difference {worst:.2e} px")
         assert worst < 0.01, (fmt, worst)
         assert "fl_x" in meta and "k1" in meta and "fl_x" not in meta["frames"][0]  # one camera: shared
     ns = json.loads((tmp_path / "nerfstudio" / "transforms.json").read_text())
@@ -162,8 +160,9 @@ def test_bundled_scene_round_trips(tmp_path: Path):
     assert up[2] / np.linalg.norm(up) > 0.999  # the mean camera up is +z
 
     export(model, images, tmp_path / "neus", "neus")
-    und = undistorter_cameras(model, images, tmp_path / "und")
-    assert check_neus(tmp_path / "neus", rec, und) < 0.01
+    worst = check_neus(tmp_path / "neus", rec)
+    print(f"bundled neus: max reprojection difference {worst:.2e} px")
+    assert worst < 0.01
     assert tree_hashes(BUNDLED) == before
 
 
@@ -236,6 +235,7 @@ def test_distorted_cameras_round_trip_with_their_distortion(dots: tuple, tmp_pat
     for fmt in ("nerfstudio", "instant-ngp"):
         export(model, images, tmp_path / fmt, fmt)
         meta, worst = check_transforms(tmp_path / fmt, rec)
+        print(f"distorted {fmt}: max reprojection difference {worst:.2e} px")
         assert worst < 0.01, (fmt, worst)
         assert "fl_x" not in meta and {"fl_x", "k1", "k2", "p1", "p2"} <= set(meta["frames"][0])
         assert meta["frames"][0]["k1"] == DISTORTION[0]
@@ -249,29 +249,33 @@ def dot_errors_neus(out: Path, drawn: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def test_undistorted_exports_put_the_pixels_where_their_cameras_say(dots: tuple, tmp_path: Path):
-    """neus (always undistorted, cropped to one size) and nerfstudio --undistort: the dots drawn
+    """neus (always undistorted) and nerfstudio --undistort: the dots drawn
     through the distorted cameras are found in the exported images within 0.05 px (mean) of where
     the exported pinhole cameras project their 3D points."""
     model, images, drawn = dots
     rec = pycolmap.Reconstruction(str(model))
     export(model, images, tmp_path / "neus", "neus")
     errs = dot_errors_neus(tmp_path / "neus", drawn)
+    print(f"distorted neus: {len(errs)} dots, centroid error mean {errs.mean():.4f} / 95 % {np.percentile(errs, 95):.4f}"
+          f" / max {errs.max():.4f} px")
     assert len(errs) > 200 and errs.mean() < 0.05 and np.percentile(errs, 95) < 0.1, (errs.mean(), errs.max())
-    und = undistorter_cameras(model, images, tmp_path / "und")
-    assert check_neus(tmp_path / "neus", rec, und) < 0.01
-    sizes = {(c.width, c.height) for c in und.cameras.values()}
-    assert len(sizes) > 1  # per-image focal lengths: the undistorter's sizes differ, the export crops
+    worst = check_neus(tmp_path / "neus", rec)
+    print(f"distorted neus: max reprojection difference {worst:.2e} px")
+    assert worst < 0.01
 
     export(model, images, tmp_path / "ns", "nerfstudio", "--undistort")
     meta = json.loads((tmp_path / "ns" / "transforms.json").read_text())
     errs = []
     for frame in meta["frames"]:
         assert frame["file_path"].startswith("images/") and frame["k1"] == 0.0
+        assert cv2.imread(str(tmp_path / "ns" / frame["mask_path"]), cv2.IMREAD_GRAYSCALE).mean() > 0.9 * 255
         img = cv2.imread(str(tmp_path / "ns" / frame["file_path"]))
         assert img.shape[:2] == (frame["h"], frame["w"])
         xyz = drawn[rec.images[frame["colmap_im_id"]].name]
         errs.append(centroid_errors(img, transforms_project(meta, frame, xyz), 0.5))
     errs = np.concatenate(errs)
+    print(f"distorted nerfstudio --undistort: {len(errs)} dots, centroid error mean {errs.mean():.4f} / 95 %"
+          f" {np.percentile(errs, 95):.4f} / max {errs.max():.4f} px")
     assert len(errs) > 200 and errs.mean() < 0.05 and np.percentile(errs, 95) < 0.1, (errs.mean(), errs.max())
 
 

@@ -7,6 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import pytest
+
+from colporf import ColporfError, features
 
 from colporf.cameras import group_cameras, set_freedom
 from colporf.colmap_io import read_matches
@@ -91,3 +94,20 @@ def test_an_interrupted_dense_database_is_cleaned_of_half_writes(tmp_path: Path)
         assert all(db.exists_two_view_geometry(i, j) for i, j in rest)
     finally:
         db.close()
+
+
+def test_a_non_finite_bundle_adjustment_stops_the_stage(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """A NaN pose out of the bundle adjustment is one error line, never the joint stage's start."""
+    rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
+
+    def nan_pose(tri: pycolmap.Reconstruction, *args) -> pycolmap.Reconstruction:
+        out = pycolmap.Reconstruction(tri)
+        image = out.images[registered_ids(out)[0]]
+        out.frames[image.frame_id].set_cam_from_world(image.camera_id, pycolmap.Rigid3d(
+            pycolmap.Rotation3d(), np.array([np.nan, 0.0, 0.0])))
+        return out
+
+    monkeypatch.setattr(features, "bundle_adjust", nan_pose)
+    with pytest.raises(ColporfError, match="the feature stage produced non-finite values"):
+        features.adjust(ws, ws.database, "all", FeatureConfig(), tmp_path / "log", show_progress=False)

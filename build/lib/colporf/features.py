@@ -1,0 +1,248 @@
+"""Feature geometry before the joint optimisation: denser SIFT tracks, then bundle adjustment.
+
+Why this stage exists: COLMAP's mapper keeps the principal point at the image centre, and a
+principal-point shift is almost a per-camera rotation (the two differ by x^2/f^2 at the image
+border), so neither the photometric term nor two-view epipolar geometry sees it well. Many
+multi-view tracks and a robust loss do. DTU scan65, mean rotation error after one BA with focal,
+principal point and distortion free: 0.368 deg on the mapper's 3.3k tracks with a squared loss
+(COLMAP's), 0.220 with a Cauchy loss, 0.187 on the 7.8k tracks of denser SIFT with a Cauchy loss.
+
+Intrinsics are refined per physical camera (:mod:`colporf.cameras`), only as far as the
+evidence supports, and a bundle adjustment that leaves a camera model non-invertible where it
+was invertible is undone. Everything runs on the private workspace; the user's database is never
+touched.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sqlite3
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from . import ColporfError, logger
+from .cameras import (CameraGroup, apply_groups, group_cameras, image_observations, intrinsics_change,
+                      invertible_fraction, regrouped, set_freedom)
+from .config import FeatureConfig
+from .workspace import Workspace, registered_ids
+from .writer import align_centres, native_stderr_to, triangulate
+
+MAX_FOCAL_CHANGE = 0.05  # the stage may move a camera's focal length by this fraction of where it started ...
+MAX_PP_CHANGE = 0.02  # ... and its principal point by this fraction of the image diagonal
+
+
+@dataclass
+class FeatureResult:
+    """The start of the joint optimisation (workspace names), the database its epipolar term
+    reads, the camera groups and what happened, for the report."""
+
+    rec: pycolmap.Reconstruction
+    database: Path
+    groups: list[CameraGroup]
+    log: list[dict] = field(default_factory=list)
+
+
+def dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
+    """``dense``, opened; created as a copy of the workspace database without features or matches
+    (under a temporary name, so its existence means it was prepared), or, left by an interrupted
+    run, cleared of the last image's keypoints without descriptors and of matches without a
+    verified geometry: what a stop between COLMAP's two writes can leave."""
+    if not dense.is_file():
+        tmp = dense.with_name(dense.name + ".tmp")
+        shutil.copyfile(ws.database, tmp)
+        db = pycolmap.Database.open(str(tmp))
+        try:
+            for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_descriptors, db.clear_keypoints):
+                clear()
+        finally:
+            db.close()
+        os.replace(tmp, dense)
+    db = pycolmap.Database.open(str(dense))
+    half = [i for i in ws.names if db.exists_keypoints(i) and not db.exists_descriptors(i)]
+    for a, b in ws.pairs:
+        if db.exists_matches(a, b) and not db.exists_two_view_geometry(a, b):
+            db.delete_matches(a, b)
+    if half:
+        db.close()
+        with sqlite3.connect(dense) as con:
+            con.executemany("DELETE FROM keypoints WHERE image_id = ?", [(i,) for i in half])
+        db = pycolmap.Database.open(str(dense))
+    return db
+
+
+def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
+    """``dense``: a database with denser SIFT features of the registered images, matched and
+    verified on the pairs the user's database verified (so its cost grows with those pairs).
+    Extraction and matching run in chunks, for progress with a time estimate; what ``dense``
+    already holds (left by an interrupted run) is not done again."""
+    db = dense_database(ws, dense)
+    try:
+        todo_images = [i for i in registered_ids(ws.rec) if not db.exists_keypoints(i)]
+        todo_pairs = [(a, b) for a, b in ws.pairs if not db.exists_two_view_geometry(a, b)]
+    finally:
+        db.close()
+    pairs = ws.pairs
+    if len(todo_images) < len(ws.names) or len(todo_pairs) < len(pairs):
+        logger.info("denser SIFT: resuming with %d of %d images and %d of %d pairs left", len(todo_images),
+                    len(ws.names), len(todo_pairs), len(pairs))
+    extract = pycolmap.FeatureExtractionOptions()
+    extract.use_gpu, extract.num_threads = False, conf.threads
+    extract.max_image_size = conf.max_image_size
+    # matching costs about features^2 per pair: cap the features so the whole stage stays bounded
+    # (mouse, 1216 pairs of 1920x1440 photos at ~5.4k features: 0.17 s per pair on 2 cores)
+    n_features = int(min(conf.max_features, np.sqrt(conf.match_budget / max(len(pairs), 1))))
+    extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
+    logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
+                conf.max_image_size, len(pairs))
+    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    match.use_gpu, match.num_threads = False, conf.threads
+    verify.ransac.random_seed = 0
+    names = [ws.rec.images[i].name for i in todo_images]
+    try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
+        for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
+                      disable=not show_progress, dynamic_ncols=True):
+            with native_stderr_to(log):
+                pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
+                                          extraction_options=extract, device=pycolmap.Device.cpu)
+        for k in tqdm(range(0, len(todo_pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
+                      disable=not show_progress, dynamic_ncols=True):
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(ws.root / "pairs.txt")
+            (ws.root / "pairs.txt").write_text("".join(
+                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in todo_pairs[k:k + conf.chunk_pairs]))
+            with native_stderr_to(log):
+                pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
+                                           verification_options=verify, device=pycolmap.Device.cpu)
+    except Exception as e:
+        raise ColporfError(f"denser feature extraction/matching failed: {e} (see {log.name})") from None
+    db = pycolmap.Database.open(str(dense))
+    try:
+        n_kp = sum(db.num_keypoints_for_image(i) for i in ws.names if db.exists_keypoints(i))
+        n_pairs = db.num_verified_image_pairs()
+    finally:
+        db.close()
+    logger.info("denser SIFT: %d keypoints in %d images, %d of %d pairs verified", n_kp, len(ws.names), n_pairs,
+                len(pairs))
+    return dense
+
+
+def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int) -> None:
+    """One pycolmap BA (Cauchy loss) on ``rec`` in place: poses and points, plus what ``free``
+    says for every camera not in ``constant``."""
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = free != "none"
+    opts.refine_extra_params = free == "all"
+    opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
+    # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    for cam_id in constant:
+        config.set_constant_cam_intrinsics(cam_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+
+def implausible(before: pycolmap.Camera, after: pycolmap.Camera) -> str:
+    """Why a bundle adjustment's camera is not believable, or ''."""
+    df, dpp = intrinsics_change(before, after)
+    if not np.all(np.isfinite(after.params)):
+        return "non-finite parameters"
+    if abs(df) > MAX_FOCAL_CHANGE:
+        return f"focal length {100 * df:+.1f} %"
+    if dpp > MAX_PP_CHANGE * np.hypot(before.width, before.height):
+        return f"principal point moved {dpp:.1f} px"
+    if invertible_fraction(after) < invertible_fraction(before) - 1e-9:
+        return "distortion no longer invertible over the image"
+    return ""
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
+                  log: Path) -> pycolmap.Reconstruction:
+    """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
+    ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
+    and no points. A group whose parameters run away (focal length, principal point beyond
+    ``MAX_*_CHANGE``, or a distortion that stops being invertible) is fixed and the BA redone."""
+    while True:
+        grouped = regrouped(rec, groups)
+        grouped.update_point_3d_errors()
+        error_before = grouped.compute_mean_reprojection_error()
+        with native_stderr_to(log):
+            tiers = [t for t in ("all", "focal-pp") if any(g.free == t for g in groups)] or ["none"]
+            for tier in tiers:
+                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free != tier}, threads)
+        bad = [(g, why) for g in groups if g.free != "none"
+               for why in [implausible(g.initial, grouped.cameras[g.camera_ids[0]])] if why]
+        if not bad:
+            break
+        for g, why in bad:
+            logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); its intrinsics stay fixed",
+                           g.camera_ids[0], len(g.image_ids), why)
+            g.free = "none"
+    out = apply_groups(rec, grouped, groups)
+    ids = registered_ids(rec)
+    src = np.stack([out.images[i].projection_center() for i in ids])
+    tgt = np.stack([rec.images[i].projection_center() for i in ids])
+    out.transform(align_centres(src, tgt, robust=False))
+    grouped.update_point_3d_errors()
+    logger.info("bundle adjustment: mean reprojection error %.3f -> %.3f px", error_before,
+                grouped.compute_mean_reprojection_error())
+    return out
+
+
+def observations(rec: pycolmap.Reconstruction) -> int:
+    return sum(p.track.length() for p in rec.points3D.values())
+
+
+def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
+           share: bool = True) -> FeatureResult:
+    """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
+
+    Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
+    alternate while the tracks keep growing: from poses a degree or more off the first
+    triangulation keeps few, mostly two-view tracks (DTU scan65 from its 1.8 deg linear-init
+    cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
+    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``share`` refines
+    agreeing cameras as one physical camera; without it every COLMAP camera stands alone.
+    """
+    rec = ws.rec
+    groups = group_cameras(rec, registered_ids(rec), share)
+    freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
+    set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own
+    if not (conf.densify or conf.bundle_adjust):
+        return FeatureResult(rec, database, groups)
+    t0 = time.perf_counter()
+    tri = triangulate(rec, database, ws.images, ws.root / "triangulation", log)
+    history = [{"round": 0, "observations": observations(tri), "seconds": time.perf_counter() - t0}]
+    logger.info("triangulation with the input poses: %d points, %d observations", tri.num_points3D(),
+                observations(tri))
+    if not conf.bundle_adjust:
+        return FeatureResult(tri, database, groups, history)
+    if tri.num_points3D() == 0:
+        raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
+    set_freedom(groups, image_observations(tri), *freedom)
+    n_shared = sum(len(g.camera_ids) > 1 for g in groups)
+    logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),
+                n_shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))
+    rounds = tqdm(range(conf.max_rounds), desc="bundle adjustment rounds", disable=not show_progress,
+                  dynamic_ncols=True)
+    for round_ in rounds:
+        posed = bundle_adjust(tri, groups, conf.threads, log)
+        retri = triangulate(posed, database, ws.images, ws.root / "triangulation", log)
+        seen, grown = observations(tri), observations(retri)
+        history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})
+        logger.info("round %d: re-triangulation %d -> %d track observations", round_ + 1, seen, grown)
+        if grown < 0.99 * seen:  # the round lost tracks: keep the previous one
+            break
+        tri = retri
+        if grown < 1.02 * seen:
+            break
+    rounds.close()
+    return FeatureResult(tri, database, groups, history)

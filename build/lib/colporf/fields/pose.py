@@ -1,0 +1,125 @@
+"""Residual fields on top of COLMAP's calibration: camera poses (PoRF or per-frame) and intrinsics."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor, nn
+
+from ..config import IntrinsicsConfig, PoseConfig
+from ..geometry import so3_exp, so3_log_np
+
+if TYPE_CHECKING:
+    from ..scene import Scene
+
+
+class InitialPoseResidual(nn.Module):
+    """Initial camera-to-world poses plus a 6-D residual in the paper's additive composition:
+    r = r0 + dr (axis-angle), t = t0 + dt (camera centre, normalised frame)."""
+
+    def __init__(self, R0: Tensor, C0: Tensor):
+        super().__init__()
+        r0 = torch.as_tensor(so3_log_np(R0.double().cpu().numpy()), dtype=torch.float32, device=R0.device)
+        self.register_buffer("r0", r0)
+        self.register_buffer("t0", C0.clone())
+
+    def residual(self) -> Tensor:
+        """[N x 6] (dr, dt)."""
+        raise NotImplementedError
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        """Refined camera-to-world rotations [N x 3 x 3] and centres [N x 3] of all frames."""
+        return self.compose(self.residual())
+
+    def compose(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        """The poses of residual ``d`` [N x 6] (additive: an average of residuals is a pose)."""
+        return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
+
+
+class PoseResidualField(InitialPoseResidual):
+    """PoRF: one MLP shared by all frames maps (i_norm, r0, t0) to an alpha-scaled 6-D residual.
+
+    r0 is the axis-angle of the initial camera-to-world rotation, t0 the camera centre in the
+    normalised frame. The last layer starts at zero, so training starts exactly at COLMAP's poses.
+    """
+
+    def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
+        super().__init__(R0, C0)
+        n = len(R0)
+        index = 2 * torch.arange(n, dtype=torch.float32, device=R0.device) / n - 1
+        self.register_buffer("inputs", torch.cat([index[:, None], self.r0, self.t0], dim=1))
+        layers: list[nn.Module] = [nn.Linear(7, conf.hidden), nn.ELU()]
+        for _ in range(conf.layers):
+            layers += [nn.Linear(conf.hidden, conf.hidden), nn.ELU()]
+        last = nn.Linear(conf.hidden, 6)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+        self.mlp = nn.Sequential(*layers, last)
+        self.alpha = conf.alpha
+
+    def residual(self) -> Tensor:
+        """[N x 6] (dr, dt) in the normalised frame, already alpha-scaled."""
+        return self.alpha * self.mlp(self.inputs)
+
+
+class PerFramePose(InitialPoseResidual):
+    """The conventional baseline: a free zero-initialised 6-D residual per image, same composition."""
+
+    def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
+        super().__init__(R0, C0)
+        self.delta = nn.Parameter(torch.zeros(len(R0), 6, device=R0.device))
+
+    def residual(self) -> Tensor:
+        return self.delta
+
+
+def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResidual:
+    return {"porf": PoseResidualField, "per-frame": PerFramePose}[conf.model](R0, C0, conf)
+
+
+class IntrinsicsResidual(nn.Module):
+    """A bounded residual per physical camera (``scene.group``) on focal length(s), principal
+    point and distortion, applied to each COLMAP camera of the group.
+
+    f = f0 * exp(max_focal * tanh(a)), c = c0 + max_pp * min(W, H) * tanh(b),
+    dk = max_dist * tanh(k). Only what the group's ``free`` allows moves (the others are
+    masked to zero); the tanh bounds stop the run-away a free principal point shows on
+    weakly constrained captures; ``prior`` is a quadratic pull on (a, b, k). Cameras with one
+    focal length keep fx = fy.
+    """
+
+    def __init__(self, scene: "Scene", conf: IntrinsicsConfig):
+        super().__init__()
+        self.conf = conf
+        n_groups, dim = len(scene.group_free), scene.dist_dim
+        self.focal = nn.Parameter(torch.zeros(n_groups, 2))
+        self.pp = nn.Parameter(torch.zeros(n_groups, 2))
+        self.dist = nn.Parameter(torch.zeros(n_groups, dim))
+        free_fp = torch.tensor([f != "none" for f in scene.group_free], dtype=torch.float32)
+        free_dist = torch.tensor([f == "all" for f in scene.group_free], dtype=torch.float32)
+        n_dist = torch.zeros(n_groups, dtype=torch.long)
+        for g, k in zip(scene.group.tolist(), scene.n_dist.tolist()):
+            n_dist[g] = max(int(n_dist[g]), k)
+        dist_mask = (torch.arange(dim)[None] < n_dist[:, None]).float() * free_dist[:, None]
+        self.register_buffer("group", scene.group.clone())
+        self.register_buffer("free_fp", free_fp)
+        self.register_buffer("dist_mask", dist_mask)
+        self.register_buffer("shared", scene.shared_focal.clone())
+        self.register_buffer("f0", scene.f0.clone())
+        self.register_buffer("c0", scene.c0.clone())
+        self.register_buffer("side", scene.side.clone())
+        self.requires_grad_(conf.mode != "none")
+
+    def forward(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Refined (f [C x 2], c [C x 2], dk [C x D]) per COLMAP camera."""
+        g = self.group
+        a = self.focal[g] * self.free_fp[g, None]
+        a = torch.where(self.shared[:, None], a.mean(1, keepdim=True).expand(-1, 2), a)
+        f = self.f0 * torch.exp(self.conf.max_focal * torch.tanh(a))
+        c = self.c0 + self.conf.max_pp * self.side[:, None] * torch.tanh(self.pp[g] * self.free_fp[g, None])
+        dk = self.conf.max_dist * torch.tanh(self.dist[g]) * self.dist_mask[g]
+        return f, c, dk
+
+    def prior(self) -> Tensor:
+        return self.conf.prior * (self.focal.square().sum() + self.pp.square().sum() + self.dist.square().sum())

@@ -1,0 +1,264 @@
+"""colporf refine: a COLMAP project in, a refined COLMAP model (and report.json) out.
+
+Stages: check everything (model, database, images) and build the private workspace; feature
+stage (denser SIFT + bundle adjustment); joint PoRF optimisation; re-triangulation. After each
+stage the user's own verified matches are triangulated with its cameras (:mod:`colporf.evidence`);
+a stage that makes their reprojection error higher or loses observations is not kept.
+
+OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,
+staging) and moved into place at the end, so it is written whole or not at all; the inputs
+are only read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pickle
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+
+from . import ColporfError, logger
+from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
+from .colmap_io import find_database, load_images, model_format, read_matches, read_model
+from .config import RefineConfig, validate
+from .evidence import Evidence, evidence, heldout_distances, significantly_lower
+from .features import FeatureResult, adjust, densify
+from .model import PoRFModel
+from .report import make_report, plot_report
+from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
+from .scene import Scene, build_scene
+from .trainer import TrainResult, train
+from .workspace import Workspace, build_workspace, to_user_names
+from .writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
+                     updated_model)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ColporfError("--device cuda was asked for but PyTorch sees no CUDA device")
+    if name not in ("cpu", "cuda"):
+        raise ColporfError(f"unknown device {name!r} (auto, cpu or cuda)")
+    return torch.device(name)
+
+
+def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence | None = None) -> bool:
+    """Keep a stage only if it is not worse on the user's matches than what it started from (and
+    than ``first``, the input, so tolerances cannot add up); record the decision."""
+    kept = new.not_worse_than(ref) and (first is None or new.not_worse_than(first))
+    stages[name] = {"evidence": new.to_dict(), "kept": kept}
+    if not kept:
+        logger.warning("%s not kept: on the database's verified matches it gives %.3f px / %d observations,"
+                       " against %.3f px / %d before it", name, new.mean_reprojection_error_px, new.observations,
+                       ref.mean_reprojection_error_px, ref.observations)
+    return kept
+
+
+def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
+                  show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """Denser SIFT + bundle adjustment, gated on the user's matches: (result, the model the joint
+    stage starts from, its evidence). A shared-camera result that is not kept is retried with
+    every COLMAP camera on its own; if neither is kept, the joint stage starts from the input.
+    The denser database grows in ``folder`` (an interrupted run continues it)."""
+    f = conf.features
+    dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
+    feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
+    check_finite(feat.rec, "the feature stage")
+    if not f.bundle_adjust:
+        return feat, feat.rec, ev_in
+    ev = evidence(feat.rec, ws, log)
+    kept = gate("feature_stage", ev, ev_in, stages)
+    if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
+        logger.info("feature stage again with every COLMAP camera on its own")
+        feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress, share=False)
+        check_finite(feat.rec, "the feature stage")
+        ev = evidence(feat.rec, ws, log)
+        kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
+    return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)
+
+
+def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
+                            log: Path, show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
+    (``feature/result.pkl`` is written last: its presence means the stage is complete)."""
+    done = run.feature / "result.pkl"
+    if done.is_file():
+        try:
+            with open(done, "rb") as fh:
+                saved = pickle.load(fh)
+            rec = pycolmap.Reconstruction(str(run.feature / "model"))
+        except Exception as e:
+            raise ColporfError(f"cannot read the saved feature stage in {run.feature} ({e}); rerun without"
+                               " --resume") from None
+        feat = FeatureResult(rec, run.feature / "database_dense.db" if saved["dense"] else ws.database,
+                             saved["groups"], saved["log"])
+        stages.update(saved["stages"])
+        logger.info("feature stage: the saved result of the interrupted run")
+        return feat, feat.rec if saved["start_is_feature"] else ws.rec, saved["evidence"]
+    run.joint.unlink(missing_ok=True)  # it belongs to a feature stage that is being redone
+    run.feature.mkdir(exist_ok=True)
+    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress)
+    model = run.feature / "model"
+    shutil.rmtree(model, ignore_errors=True)
+    model.mkdir()
+    feat.rec.write_binary(str(model))
+    saved = {"dense": conf.features.densify, "groups": feat.groups, "log": feat.log, "evidence": ev_start,
+             "start_is_feature": start is feat.rec,
+             "stages": {k: v for k, v in stages.items() if k.startswith("feature_stage")}}
+    atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
+    logger.debug("checkpoint: feature stage saved")
+    return feat, start, ev_start
+
+
+def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
+               ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
+    """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
+    better with the cameras it started from, or the user's matches are worse than with the input
+    cameras (so tolerances cannot add up: real capture 'tank' went 0.724 -> 0.756 px without this);
+    without held-out matches, only if the user's matches are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
+    with the iterate average it ended at or below its start in 9 of 12 benchmark runs with ground
+    truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
+    matches cannot see is one that does not matter to them."""
+    d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
+    held = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
+            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    if len(d["joint"]) < 2:
+        kept = gate("joint_stage", ev, ev_start, stages, ev_in)
+        stages["joint_stage"].update(decided_by="evidence", heldout=held)
+        return kept
+    kept = not significantly_lower(d["start"], d["joint"]) and ev.not_worse_than(ev_in)  # never worse than the input
+    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held}
+    (logger.info if kept else logger.warning)(
+        "joint_stage %s: the held-out pairs' matches give %.4f px with its cameras, %.4f px with those it"
+        " started from; the database's matches %.3f px, against %.3f px with the input cameras",
+        "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean(), ev.mean_reprojection_error_px,
+        ev_in.mean_reprojection_error_px)
+    return kept
+
+
+def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
+                mode: str) -> tuple[pycolmap.Reconstruction, pycolmap.Sim3d]:
+    """``start`` with the trained poses (back in its frame by a robust Sim(3) on the centres) and
+    intrinsics; a camera whose refined distortion would stop being invertible keeps its own."""
+    R_w, C_w = to_world(scene.norm, result.R, result.C)
+    centres = np.stack([start.images[i].projection_center() for i in scene.image_ids])
+    sim = align_centres(C_w, centres, robust=True)
+    R_out, C_out = sim3_apply(sim, R_w, C_w)
+    cameras = {}
+    if mode != "none":
+        for k, cam_id in enumerate(scene.camera_ids):
+            cam = refined_camera(start.cameras[cam_id], result.focal[k], result.pp[k], result.dist_delta[k])
+            if invertible_fraction(cam) < invertible_fraction(start.cameras[cam_id]) - 1e-9:
+                logger.warning("camera %d: the refined distortion is not invertible everywhere; kept as it was", cam_id)
+                continue
+            cameras[cam_id] = cam
+    return updated_model(start, scene.image_ids, R_out, C_out, cameras), sim
+
+
+FIELD_FILE = "field.pt"
+
+
+def save_field(path: Path, model: PoRFModel, scene: Scene, sim: pycolmap.Sim3d, joint_kept: bool) -> None:
+    """The trained scene field with what maps its normalised frame to the output's world frame
+    (x_out = s R (x_norm * scale + centre) + t), for ``colporf mesh``."""
+    torch_save({
+        "field_config": dataclasses.asdict(model.conf.field),
+        "state": {k: v.detach().cpu() for k, v in model.field.state_dict().items()},
+        "centre": scene.norm.centre.tolist(), "scale": float(scene.norm.scale),
+        "sim": {"scale": float(sim.scale), "rotation": sim.rotation.matrix().tolist(),
+                "translation": np.asarray(sim.translation).tolist()},
+        "joint_kept": joint_kept,
+    }, path)
+
+
+def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, work: Path,
+               conf: RefineConfig) -> Scene:
+    """The scene of a model as it stands (no feature stage), for benchmarks and tests."""
+    ws = build_workspace(rec, images_dir, database, work)
+    ids = sorted(ws.names, key=ws.names.get)
+    images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress=False)
+    f = conf.features
+    groups = group_cameras(ws.rec, ids)
+    set_freedom(groups, image_observations(ws.rec), conf.intrinsics.mode, f.min_images, f.min_obs_focal,
+                f.min_obs_distortion)
+    return build_scene(ws.rec, ids, [ws.names[i] for i in ids], images, read_matches(ws.database, ids), groups,
+                       conf.intrinsics.mode == "all")
+
+
+def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None = None,
+         overwrite: bool = False, show_progress: bool = True, resume: bool = False) -> pycolmap.Reconstruction:
+    """Refine the model in ``sparse_dir`` and write it, with ``report.json``, to ``out_dir``.
+
+    Everything is written in the output's run folder (:class:`RunDir`); ``out_dir`` appears whole at
+    the end or not at all. SIGINT/SIGTERM stop between two steps (:class:`Interrupted`, with what
+    was kept); ``resume`` continues from what a stopped run of the same inputs and settings kept."""
+    t0 = time.perf_counter()
+    validate(conf)
+    logger.info("config: %s", json.dumps(conf.to_dict()))
+    database = find_database(sparse_dir, database)
+    check_overlap(out_dir, [sparse_dir, images_dir, database])
+    fmt = model_format(sparse_dir)
+    rec = read_model(sparse_dir)
+    device = pick_device(conf.device)
+    settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
+    final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
+        conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed), resume)
+    logger.info("wrote %s", out_dir)
+    return final
+
+
+def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_dir: Path, database: Path,
+            device: torch.device, run: RunDir, stop: StopSignals, show_progress: bool, t0: float,
+            resumed: bool) -> pycolmap.Reconstruction:
+    """The stages, in the run folder; the complete output in ``run.staging``."""
+    torch.manual_seed(conf.seed)
+    timings: dict[str, float] = {}
+    log = run.staging / "colmap.log"
+    ws = build_workspace(rec, images_dir, database, run.work, conf.holdout)
+    image_ids = sorted(ws.names, key=ws.names.get)
+    images = load_images(rec, image_ids, images_dir, conf.render.max_image_size, show_progress)
+    timings["check_and_load"] = time.perf_counter() - t0
+    ev_in = evidence(ws.rec, ws, log)
+    stages: dict = {"input": {"evidence": ev_in.to_dict(), "kept": True}}
+    logger.info("input cameras on the database's matches: %.3f px, %d observations",
+                ev_in.mean_reprojection_error_px, ev_in.observations)
+
+    t = time.perf_counter()
+    feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress)
+    timings["feature_stage"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    matches = read_matches(feat.database, image_ids)
+    scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
+                        conf.intrinsics.mode == "all").to(device)
+    del images
+    model = PoRFModel(scene, conf).to(device)
+    timings["before_training"] = time.perf_counter() - t0
+    result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
+    posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
+    check_finite(posed, "the joint optimisation")
+    chosen = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages) else start
+    timings["joint_stage"] = time.perf_counter() - t
+
+    logger.info("re-triangulating the points with the refined cameras")
+    final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
+    check_finite(final, "the final triangulation")
+    out = run.staging
+    (final.write_binary if fmt == "bin" else final.write_text)(str(out))
+    timings["total"] = time.perf_counter() - t0
+    report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
+                         timings, device)
+    report["resumed"] = resumed
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    save_field(out / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])
+    plot_report(report, out / "report.png")
+    return final

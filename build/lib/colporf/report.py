@@ -1,0 +1,119 @@
+"""What a run leaves for a person to check: report.json (numbers) and report.png (curves)."""
+
+from __future__ import annotations
+
+import platform
+import sys
+
+import numpy as np
+import pycolmap
+import torch
+
+from . import __version__, logger
+from .cameras import intrinsics_change
+from .config import RefineConfig
+from .features import FeatureResult
+from .geometry import rotation_angle_deg
+from .scene import Scene
+from .trainer import TrainResult
+
+
+FOCAL_FLAG = 0.05  # relative focal change reported as large
+PP_FLAG = 0.02  # principal point shift, fraction of the shorter side
+ROTATION_FLAG_DEG = 2.0  # per-image rotation change reported as large (inputs are expected ~1 deg off)
+
+
+def _poses(rec: pycolmap.Reconstruction, image_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    w_from_c = [rec.images[i].cam_from_world().inverse() for i in image_ids]
+    return np.stack([p.rotation.matrix() for p in w_from_c]), np.stack([p.translation for p in w_from_c])
+
+
+def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, image_ids: list[int],
+                  rot: np.ndarray) -> list[str]:
+    """Plain-language flags for changes far beyond what pose refinement should do."""
+    flags = []
+    for cam_id in sorted({rec.images[i].camera_id for i in image_ids}):
+        a, b = rec.cameras[cam_id], final.cameras[cam_id]
+        df, dpp = intrinsics_change(a, b)
+        if abs(df) > FOCAL_FLAG or dpp > PP_FLAG * min(a.width, a.height):
+            flags.append(f"camera {cam_id}: focal length {a.mean_focal_length():.1f} -> {b.mean_focal_length():.1f}"
+                         f" ({100 * df:+.1f} %), principal point moved {dpp:.1f} px")
+    for image_id, r in zip(image_ids, rot):
+        if r > ROTATION_FLAG_DEG:
+            flags.append(f"image {rec.images[image_id].name}: rotated by {r:.2f} deg")
+    return flags
+
+
+def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, start: pycolmap.Reconstruction,
+                final: pycolmap.Reconstruction, result: TrainResult, sim: pycolmap.Sim3d, feat: FeatureResult,
+                stages: dict, timings: dict, device: torch.device) -> dict:
+    """Everything a person needs to check a run: what each stage changed and whether it was kept
+    (with its evidence), cameras and their groups, losses, settings, timings, warnings."""
+    ids = scene.image_ids
+    (R_in, C_in), (R_st, _), (R_new, C_new) = _poses(rec, ids), _poses(start, ids), _poses(final, ids)
+    rot, rot_feat = rotation_angle_deg(R_in, R_new), rotation_angle_deg(R_in, R_st)
+    cen = np.linalg.norm(C_new - C_in, axis=1)
+    per_image = [{"image_id": i, "name": rec.images[i].name, "camera_id": rec.images[i].camera_id,
+                  "rotation_change_deg": float(r), "rotation_change_by_features_deg": float(rf),
+                  "centre_change": float(c)} for i, r, rf, c in zip(ids, rot, rot_feat, cen)]
+    group_of = {c: g for g, grp in enumerate(feat.groups) for c in grp.camera_ids}
+    cameras = {str(cid): {"model": rec.cameras[cid].model_name, "group": group_of.get(cid),
+                          "refined": feat.groups[group_of[cid]].free if cid in group_of else "none",
+                          "params_in": list(map(float, rec.cameras[cid].params)),
+                          "params_after_features": list(map(float, start.cameras[cid].params)),
+                          "params_out": list(map(float, final.cameras[cid].params))}
+               for cid in sorted({rec.images[i].camera_id for i in ids})}
+    warnings = large_changes(rec, final, ids, rot)
+    for w in warnings:
+        logger.warning("large change: %s", w)
+    last = result.history[-1] if result.history else {}
+    return {
+        "colporf_version": __version__,
+        "versions": {"python": sys.version.split()[0], "torch": torch.__version__, "pycolmap": pycolmap.__version__,
+                     "numpy": np.__version__, "platform": platform.platform()},
+        "device": str(device),
+        "settings": conf.to_dict(),
+        "timings_s": {**timings, "train": result.seconds,
+                      "per_iteration_ms": 1000 * result.seconds / max(conf.iters, 1)},
+        "summary": {"num_images": len(per_image), "num_cameras": len(cameras), "num_camera_groups": len(feat.groups),
+                    "num_pairs": int(len(scene.pair_i)),
+                    "mean_rotation_change_deg": float(rot.mean()),
+                    "mean_rotation_change_by_features_deg": float(rot_feat.mean()),
+                    "max_rotation_change_deg": float(rot.max()),
+                    "mean_centre_change": float(cen.mean()), "num_points3D": final.num_points3D(),
+                    "mean_reprojection_error_px": float(final.compute_mean_reprojection_error())},
+        "stages": stages,
+        "feature_rounds": feat.log,
+        "warnings": warnings,
+        "final_losses": {k: last.get(k) for k in ("colour", "eikonal", "epipolar", "inlier_rate", "prior", "total")},
+        "alignment_to_input": {"scale": float(sim.scale), "rotation_xyzw": sim.rotation.quat.tolist(),
+                               "translation": np.asarray(sim.translation).tolist()},
+        "normalisation": {"centre": scene.norm.centre.tolist(), "scale": scene.norm.scale},
+        "cameras": cameras,
+        "per_image": per_image,
+        "loss_history": result.history,
+    }
+
+
+def plot_report(report: dict, path) -> None:
+    """Loss terms and pose updates over the iterations, and the rotation change per image."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    hist = report["loss_history"]
+    it = [h["iteration"] for h in hist]
+    fig = Figure(figsize=(12, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots(1, 3)
+    ax[0].plot(it, [h["colour"] for h in hist], label="colour L1")
+    ax[0].plot(it, [h["eikonal"] for h in hist], label="eikonal")
+    ax[0].set(xlabel="iteration", title="rendering losses", yscale="log")
+    ax[0].legend()
+    ax[1].plot(it, [h["epipolar"] for h in hist], label="epipolar (px)")
+    ax[1].plot(it, [h["mean_rotation_update_deg"] for h in hist], label="mean rotation update (deg)")
+    ax[1].set(xlabel="iteration", title="epipolar term and pose updates")
+    ax[1].legend()
+    per = report["per_image"]
+    ax[2].bar(range(len(per)), [p["rotation_change_deg"] for p in per])
+    ax[2].set(xlabel="image (by name)", ylabel="deg", title="rotation change applied, per image")
+    fig.savefig(path, dpi=90)

@@ -1,0 +1,204 @@
+"""The normalised scene: everything training needs, as tensors, plus the Sim(3) that undoes it.
+
+Built once from a checked model, its images and its matches. World -> normalised is
+x_n = (x_w - centre) / scale, chosen so the object of interest fills the unit sphere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+import torch
+from torch import Tensor
+
+from . import ColporfError, logger
+from .cameras import CameraGroup
+from .colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """x_norm = (x_world - centre) / scale."""
+
+    centre: np.ndarray  # [3]
+    scale: float
+
+    def to_norm(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.centre) / self.scale
+
+    def to_world(self, x: np.ndarray) -> np.ndarray:
+        return x * self.scale + self.centre
+
+
+def fit_normalisation(points: np.ndarray, centres: np.ndarray, quantile: float = 0.9) -> Normalisation:
+    """A robust unit sphere around the sparse points, cameras kept outside its core.
+
+    Centre: median of the points after dropping those beyond 5 median-absolute-deviations
+    (SfM strays far from the object). Scale: the ``quantile`` of point distances, reduced if
+    needed so the median camera sits at >= 1.5 radii: object-centric captures then have the
+    cameras in the contracted region, where the field is coarse anyway.
+    """
+    if len(points) < 10:  # too few points to trust: use the cameras' centroid
+        points = centres
+    centre = np.median(points, axis=0)
+    d = np.linalg.norm(points - centre, axis=1)
+    mad = np.median(np.abs(d - np.median(d))) + 1e-12
+    keep = d <= np.median(d) + 5 * 1.4826 * mad
+    centre = np.median(points[keep], axis=0)
+    d = np.linalg.norm(points[keep] - centre, axis=1)
+    scale = float(np.quantile(d, quantile))
+    cam_dist = float(np.median(np.linalg.norm(centres - centre, axis=1)))
+    scale = min(scale, cam_dist / 1.5) if cam_dist > 0 else scale
+    if not np.isfinite(scale) or scale <= 0:
+        raise ColporfError("cannot normalise the scene: the sparse points and cameras are degenerate")
+    return Normalisation(centre=centre, scale=scale)
+
+
+@dataclass
+class Scene:
+    """Tensors for training. Images are ordered by name; index i is the frame index of PoRF.
+
+    Cameras (index c) are the COLMAP cameras of the registered images; ``group`` [C] maps
+    them to the physical camera whose intrinsics residual they share. Pixels are uint8 and
+    unprojected when sampled (``unproject``, on the CPU); matched keypoints are unprojected
+    once. Matches index the flat keypoint table: ``match_a``/``match_b`` [M], grouped by pair
+    (``pair_i``/``pair_j`` image indices, ``pair_offset``/``pair_count``).
+    """
+
+    image_ids: list[int]
+    names: list[str]
+    norm: Normalisation
+    R0: Tensor  # [N x 3 x 3] initial camera-to-world, normalised frame
+    C0: Tensor  # [N x 3]
+    cam_index: Tensor  # [N]
+    camera_ids: list[int]  # [C]
+    group: Tensor  # [C] physical-camera index
+    group_free: list[str]  # [G] none | focal-pp | all
+    f0: Tensor  # [C x 2]
+    c0: Tensor  # [C x 2]
+    side: Tensor  # [C] shorter image side (px)
+    shared_focal: Tensor  # [C] bool: the model has one focal length
+    n_dist: Tensor  # [C] distortion parameters exposed to refinement (zero-padded to dist_dim)
+    dist_dim: int
+    unproject: Unprojector
+    rgb: Tensor  # [sum w*h x 3] uint8
+    pix_offset: Tensor  # [N]
+    pix_size: Tensor  # [N x 2] stored (w, h)
+    pix_scale: Tensor  # [N x 2] full / stored
+    kp: Unprojection  # tensors, [K] flat over all matched keypoints
+    kp_uv: Tensor  # [K x 2] COLMAP image coordinates
+    match_a: Tensor  # [M]
+    match_b: Tensor
+    pair_i: Tensor  # [P]
+    pair_j: Tensor
+    pair_offset: Tensor
+    pair_count: Tensor
+
+    @property
+    def num_images(self) -> int:
+        return len(self.image_ids)
+
+    def to(self, device: torch.device) -> "Scene":
+        """Move every tensor to ``device`` (returns self; the scene is built for one device)."""
+        for name, value in vars(self).items():
+            if isinstance(value, Tensor):
+                setattr(self, name, value.to(device))
+        self.kp = Unprojection(*(t.to(device) for t in (self.kp.x0, self.kp.Gy, self.kp.Gk, self.kp.valid)))
+        return self
+
+    def nbytes(self) -> int:
+        """Bytes held by the scene's tensors (the memory test's measure)."""
+        tensors = [v for v in vars(self).values() if isinstance(v, Tensor)]
+        tensors += [self.kp.x0, self.kp.Gy, self.kp.Gk, self.kp.valid]
+        return sum(t.numel() * t.element_size() for t in tensors)
+
+
+def _f32(a: np.ndarray) -> Tensor:
+    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+
+
+def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[str], images: ImageStore,
+                matches: Matches, groups: list[CameraGroup], with_distortion: bool) -> Scene:
+    """Normalise the model and pack images, cameras and matches into tensors (float32).
+    ``names`` are the user's image names (``rec`` may be a workspace model)."""
+    poses = [rec.images[i].cam_from_world().inverse() for i in image_ids]
+    R_c2w = np.stack([p.rotation.matrix() for p in poses])
+    centres = np.stack([p.translation for p in poses])
+    points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    norm = fit_normalisation(points, centres)
+
+    camera_ids = sorted({rec.images[i].camera_id for i in image_ids})
+    cidx = {c: k for k, c in enumerate(camera_ids)}
+    cams = [rec.cameras[c] for c in camera_ids]
+    gidx = {c: g for g, grp in enumerate(groups) for c in grp.camera_ids}
+    dist_dim = max(len(c.extra_params_idxs()) for c in cams) if with_distortion else 0
+    unproject = Unprojector(cams, dist_dim)
+    f0, c0 = zip(*(pinhole_params(c) for c in cams))
+
+    index = {image_id: k for k, image_id in enumerate(image_ids)}
+    # flat table of the keypoints that take part in a match, unprojected once
+    used: dict[int, list[np.ndarray]] = {i: [] for i in image_ids}
+    for (id1, id2), m in zip(matches.pairs, matches.index):
+        used[id1].append(m[:, 0])
+        used[id2].append(m[:, 1])
+    kp_start, kp_used, kp_uv, kp_cam, start = {}, {}, [], [], 0
+    for image_id in image_ids:
+        kp_used[image_id] = np.unique(np.concatenate(used[image_id])) if used[image_id] else np.zeros(0, np.int64)
+        kp_start[image_id] = start
+        start += len(kp_used[image_id])
+        if len(kp_used[image_id]):
+            kp_uv.append(matches.keypoints[image_id][kp_used[image_id]])
+            kp_cam.append(np.full(len(kp_used[image_id]), cidx[rec.images[image_id].camera_id]))
+    uv_all, cam_all = np.concatenate(kp_uv), np.concatenate(kp_cam)
+    kp = unproject(cam_all, uv_all)
+
+    def flat(image_id: int, idx: np.ndarray) -> np.ndarray:
+        return kp_start[image_id] + np.searchsorted(kp_used[image_id], idx)
+
+    a_all, b_all, pi, pj, counts = [], [], [], [], []
+    for (id1, id2), m in zip(matches.pairs, matches.index):
+        a, b = flat(id1, m[:, 0]), flat(id2, m[:, 1])
+        keep = kp.valid[a] & kp.valid[b]  # keypoints a camera model cannot unproject are left out
+        if keep.sum() < 8:
+            continue
+        a_all.append(a[keep])
+        b_all.append(b[keep])
+        pi.append(index[id1])
+        pj.append(index[id2])
+        counts.append(int(keep.sum()))
+    if not counts:
+        raise ColporfError("no verified matches are left inside the region the camera models can unproject")
+    counts_np = np.array(counts)
+    logger.debug("scene: %d keypoints, %d matches in %d pairs", len(uv_all), counts_np.sum(), len(counts))
+    return Scene(
+        image_ids=list(image_ids),
+        names=list(names),
+        norm=norm,
+        R0=_f32(R_c2w),
+        C0=_f32(norm.to_norm(centres)),
+        cam_index=torch.as_tensor([cidx[rec.images[i].camera_id] for i in image_ids]),
+        camera_ids=camera_ids,
+        group=torch.as_tensor([gidx[c] for c in camera_ids]),
+        group_free=[g.free for g in groups],
+        f0=_f32(np.stack(f0)),
+        c0=_f32(np.stack(c0)),
+        side=_f32(np.array([min(c.width, c.height) for c in cams], np.float64)),
+        shared_focal=torch.as_tensor([len(c.focal_length_idxs()) == 1 for c in cams]),
+        n_dist=torch.as_tensor([min(len(c.extra_params_idxs()), dist_dim) for c in cams]),
+        dist_dim=dist_dim,
+        unproject=unproject,
+        rgb=torch.from_numpy(images.pixels),
+        pix_offset=torch.as_tensor(images.offsets),
+        pix_size=torch.as_tensor(images.sizes),
+        pix_scale=_f32(images.scale),
+        kp=Unprojection(_f32(kp.x0), _f32(kp.Gy), _f32(kp.Gk), torch.as_tensor(kp.valid)),
+        kp_uv=_f32(uv_all),
+        match_a=torch.as_tensor(np.concatenate(a_all)),
+        match_b=torch.as_tensor(np.concatenate(b_all)),
+        pair_i=torch.as_tensor(pi),
+        pair_j=torch.as_tensor(pj),
+        pair_offset=torch.as_tensor(np.concatenate([[0], np.cumsum(counts_np)[:-1]])),
+        pair_count=torch.as_tensor(counts_np),
+    )

@@ -1,0 +1,135 @@
+"""Back to COLMAP: undo the normalisation, align onto the input, set poses/intrinsics, triangulate.
+
+The refined model keeps every camera id/model, image id/name and rig/frame of the input;
+only poses, the refined camera parameters and the 3D points (re-triangulated with the
+refined poses held fixed) change.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import ColporfError
+from .scene import Normalisation
+
+
+def sim3_apply(sim: pycolmap.Sim3d, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Transform camera-to-world poses (R [N x 3 x 3], C [N x 3]) by a similarity."""
+    Rs = sim.rotation.matrix()
+    return Rs @ R, sim.scale * C @ Rs.T + sim.translation
+
+
+def align_centres(src: np.ndarray, tgt: np.ndarray, robust: bool) -> pycolmap.Sim3d:
+    """tgt_from_src on camera centres: Umeyama, or LO-RANSAC at 2% of the scene extent.
+
+    Fewer than 3 cameras do not fix a similarity: identity then.
+    """
+    if len(src) < 3:
+        return pycolmap.Sim3d()
+    sim = None
+    if robust:
+        opts = pycolmap.RANSACOptions()
+        opts.max_error = 0.02 * float(np.linalg.norm(tgt - tgt.mean(0), axis=1).mean()) + 1e-12
+        opts.random_seed = 0
+        sim = pycolmap.estimate_sim3d_robust(src, tgt, opts)
+        sim = sim["tgt_from_src"] if isinstance(sim, dict) else sim
+    if sim is None:
+        sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        raise ColporfError("cannot align the refined cameras onto the input ones (degenerate centres)")
+    return sim
+
+
+def refined_camera(cam: pycolmap.Camera, focal: np.ndarray, pp: np.ndarray, dist_delta: np.ndarray) -> pycolmap.Camera:
+    """A copy of ``cam`` with refined focal length(s), principal point and distortion."""
+    out = pycolmap.Camera(cam.todict())
+    params = np.array(cam.params, dtype=np.float64)
+    f_idx = list(cam.focal_length_idxs())
+    params[f_idx] = focal.mean() if len(f_idx) == 1 else focal
+    params[list(cam.principal_point_idxs())] = pp
+    extra = list(cam.extra_params_idxs())
+    if len(dist_delta) and extra:
+        params[extra] += dist_delta[: len(extra)]
+    out.params = params
+    return out
+
+
+def updated_model(rec: pycolmap.Reconstruction, image_ids: list[int], R_c2w: np.ndarray, C: np.ndarray,
+                  cameras: dict[int, pycolmap.Camera]) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with new world poses for ``image_ids`` and the given cameras, no points."""
+    out = pycolmap.Reconstruction(rec)
+    for cam_id, cam in cameras.items():
+        out.cameras[cam_id].params = cam.params
+    for image_id, R, c in zip(image_ids, R_c2w, C):
+        image = out.images[image_id]
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R.T), -R.T @ c)
+        out.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
+    for point_id in list(out.point3D_ids()):
+        out.delete_point3D(point_id)
+    return out
+
+
+def check_finite(rec: pycolmap.Reconstruction, what: str) -> None:
+    """Stop with one line if any camera parameter, pose or 3D point of ``rec`` is not finite:
+    a NaN must never reach a written model."""
+    bad = [f"camera {i}" for i, cam in rec.cameras.items() if not np.all(np.isfinite(cam.params))]
+    bad += [f"image {im.name}" for im in rec.images.values()
+            if im.has_pose and not np.all(np.isfinite(im.cam_from_world().matrix()))]
+    n_points = sum(not np.all(np.isfinite(p.xyz)) for p in rec.points3D.values())
+    if n_points:
+        bad.append(f"{n_points} 3D points")
+    if bad:
+        raise ColporfError(f"{what} produced non-finite values ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''});"
+                           " nothing was written")
+
+
+@contextmanager
+def native_stderr_to(path: Path) -> Iterator[None]:
+    """Send C++-level stderr (COLMAP's glog) to ``path`` for a while: pycolmap's triangulation
+    resets glog's level, so minloglevel alone does not keep a run quiet."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path,
+                log: Path) -> pycolmap.Reconstruction:
+    """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator),
+    in a copy of ``rec`` (pycolmap replaces the points of the model it is given).
+
+    ``database`` must be a workspace database (never the user's): its cameras are set to the model's first, since
+    COLMAP requires them to agree (a model given other intrinsics than SfM's would fail).
+    """
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        db = pycolmap.Database.open(str(database))
+        try:
+            for cam_id, cam in rec.cameras.items():
+                if db.exists_camera(cam_id):
+                    db.update_camera(cam)
+        finally:
+            db.close()
+        with native_stderr_to(log):
+            return pycolmap.triangulate_points(pycolmap.Reconstruction(rec), str(database), str(images_dir), str(work),
+                                               clear_points=True)
+    except Exception as e:
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()] if log.exists() else []
+        raise ColporfError(f"point triangulation failed: {lines[-1] if lines else e}") from None
+
+
+def to_world(norm: Normalisation, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised camera-to-world poses back into the input's world frame (exact inverse)."""
+    return R.copy(), norm.to_world(C)
