@@ -249,16 +249,23 @@ def dot_errors_neus(out: Path, drawn: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def test_undistorted_exports_put_the_pixels_where_their_cameras_say(dots: tuple, tmp_path: Path):
-    """neus (always undistorted) and nerfstudio --undistort: the dots drawn
-    through the distorted cameras are found in the exported images within 0.05 px (mean) of where
-    the exported pinhole cameras project their 3D points."""
+    """neus (always undistorted) and nerfstudio --undistort: every dot drawn through the distorted
+    cameras is found in the exported images within 0.05 px of where the exported pinhole cameras
+    project its 3D point."""
     model, images, drawn = dots
     rec = pycolmap.Reconstruction(str(model))
+    base = []  # the measurement itself, in the drawn images: it must resolve far below 0.05 px
+    for im in rec.images.values():
+        x = drawn[im.name] @ im.cam_from_world().rotation.matrix().T + im.cam_from_world().translation
+        base.append(centroid_errors(cv2.imread(str(images / im.name)), rec.cameras[im.camera_id].img_from_cam(x), 0.5))
+    base = np.concatenate(base)
+    print(f"drawn images: {len(base)} dots, centroid error mean {base.mean():.4f} / max {base.max():.4f} px")
+    assert base.max() < 0.02
     export(model, images, tmp_path / "neus", "neus")
     errs = dot_errors_neus(tmp_path / "neus", drawn)
     print(f"distorted neus: {len(errs)} dots, centroid error mean {errs.mean():.4f} / 95 % {np.percentile(errs, 95):.4f}"
           f" / max {errs.max():.4f} px")
-    assert len(errs) > 200 and errs.mean() < 0.05 and np.percentile(errs, 95) < 0.1, (errs.mean(), errs.max())
+    assert len(errs) > 0.9 * len(base) and errs.max() < 0.05, (errs.mean(), errs.max())
     worst = check_neus(tmp_path / "neus", rec)
     print(f"distorted neus: max reprojection difference {worst:.2e} px")
     assert worst < 0.01
@@ -276,7 +283,7 @@ def test_undistorted_exports_put_the_pixels_where_their_cameras_say(dots: tuple,
     errs = np.concatenate(errs)
     print(f"distorted nerfstudio --undistort: {len(errs)} dots, centroid error mean {errs.mean():.4f} / 95 %"
           f" {np.percentile(errs, 95):.4f} / max {errs.max():.4f} px")
-    assert len(errs) > 200 and errs.mean() < 0.05 and np.percentile(errs, 95) < 0.1, (errs.mean(), errs.max())
+    assert len(errs) > 0.9 * len(base) and errs.max() < 0.05, (errs.mean(), errs.max())
 
 
 def test_export_errors_are_one_line(dots: tuple, tmp_path: Path):
