@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from fuzzing import FAILURES, all_cases, cleanup, run_case  # noqa: E402
 
-CLASSES = ("model", "database", "images", "arguments")
+CLASSES = ("model", "database", "images", "arguments", "export")
 
 
 def table(rows: list[dict]) -> str:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import shutil
 import sqlite3
@@ -50,10 +51,11 @@ class Case:
     """One mutation: ``mutate(project, out, rng)`` changes the copy and returns the argv after
     ``colporf refine`` (``default_argv`` for most)."""
 
-    cls: str  # model | database | images | arguments
+    cls: str  # model | database | images | arguments | export
     name: str
     mutate: Callable[[Path, Path, Rng], list[str]]
     random: bool = True  # False: the same for every seed (one run is enough)
+    verb: str = "refine"
 
 
 @dataclass
@@ -534,7 +536,20 @@ def all_cases() -> list[Case]:
     cases = [Case("model", f.__name__, f) for f in model]
     cases += [Case("database", f.__name__, f) for f in database]
     cases += [Case("images", f.__name__, f) for f in images]
+    cases += [Case("export", f"export {f.__name__}", as_export(f), verb="export") for f in model + images]
     return cases + argument_cases() + setting_cases()
+
+
+EXPORT_FORMATS = (["neus"], ["nerfstudio"], ["instant-ngp"], ["nerfstudio", "--undistort"])
+
+
+def as_export(mutate: Callable[[Path, Path, Rng], list[str]]) -> Callable[[Path, Path, Rng], list[str]]:
+    """The same hostile model or images for ``colporf export``, in a format picked by the seed."""
+    def export(p: Path, out: Path, rng: Rng) -> list[str]:
+        model, images, flag, target = mutate(p, out, rng)[:4]
+        fmt = EXPORT_FORMATS[int(rng.integers(len(EXPORT_FORMATS)))]
+        return [model, images, flag, target, "--format", *fmt, "-q"]
+    return export
 
 
 # ---- the judge -----------------------------------------------------------------------------
@@ -550,17 +565,44 @@ def hashes(root: Path) -> dict[str, str]:
     return out
 
 
+def _registered(project: Path) -> set[str] | None:
+    try:
+        src = pycolmap.Reconstruction(str(project / "sparse" / "0"))
+        return {im.name for im in src.images.values() if im.has_pose}
+    except Exception:
+        return None  # the input itself is odd but was accepted; check the output alone
+
+
+def _valid_export(out: Path, project: Path) -> str:
+    """'' if ``out`` holds one camera per registered image of the input, with finite numbers."""
+    want = _registered(project)
+    if (out / "cameras_sphere.npz").is_file():
+        frames = json.loads((out / "cameras.json").read_text())["frames"]
+        mats = np.load(out / "cameras_sphere.npz")
+        numbers = [mats[k] for k in mats.files]
+        files = [f["file"] for f in frames]
+    elif (out / "transforms.json").is_file():
+        meta = json.loads((out / "transforms.json").read_text())
+        frames = meta["frames"]
+        numbers = [np.array(f["transform_matrix"]) for f in frames]
+        files = [f["file_path"] for f in frames]
+    else:
+        return "no cameras_sphere.npz or transforms.json"
+    if want is not None and len(frames) != len(want):
+        return f"export has {len(frames)} frames, the input {len(want)} registered images"
+    if not all(np.all(np.isfinite(m)) for m in numbers):
+        return "non-finite camera in the export"
+    missing = [f for f in files if not (out / f).is_file()]
+    return f"exported frame file missing: {missing[0]}" if missing else ""
+
+
 def _valid_output(out: Path, project: Path) -> str:
     """'' if ``out`` is a complete model of the input's registered images, else why not."""
     try:
         rec = pycolmap.Reconstruction(str(out))
     except Exception as e:
         return f"output unreadable: {e}"
-    try:
-        src = pycolmap.Reconstruction(str(project / "sparse" / "0"))
-        want = {im.name for im in src.images.values() if im.has_pose}
-    except Exception:
-        want = None  # the input itself is odd but was accepted; check the output alone
+    want = _registered(project)
     got = {im.name for im in rec.images.values() if im.has_pose}
     if want is not None and got != want:
         return f"output has {len(got)} registered images, the input {len(want)}"
@@ -585,7 +627,7 @@ def run_case(case: Case, seed: int, work: Path, timeout: float = 300) -> Outcome
         argv = case.mutate(project, out, np.random.default_rng(seed))
         before = hashes(work)
         try:
-            proc = subprocess.run([str(COLPORF), "refine", *argv], capture_output=True, text=True, errors="replace",
+            proc = subprocess.run([str(COLPORF), case.verb, *argv], capture_output=True, text=True, errors="replace",
                                   timeout=timeout, cwd=work, env={**os.environ, "OMP_NUM_THREADS": "1"})
             code, stderr = proc.returncode, proc.stderr
         except subprocess.TimeoutExpired as e:
@@ -619,7 +661,7 @@ def run_case(case: Case, seed: int, work: Path, timeout: float = 300) -> Outcome
             return outcome("modified-input", ", ".join(k for k in changed if not inside_out(k))[:300])
         if [k for k in new if not inside_out(k)]:
             return outcome("half-output", "written beside the output: " + ", ".join(k for k in new if not inside_out(k)))
-        why = _valid_output(work / target, project)
+        why = (_valid_export if case.verb == "export" else _valid_output)(work / target, project)
         return outcome("invalid-output", why) if why else outcome("success", errors[-1] if errors else "")
     if changed:
         return outcome("modified-input", ", ".join(changed)[:300])

@@ -119,7 +119,8 @@ def check_neus(out: Path, rec: pycolmap.Reconstruction) -> float:
         img = cv2.imread(str(out / frame["file"]))
         assert img.shape[:2] == (h, w)
         mask = cv2.imread(str(out / "mask" / Path(frame["file"]).name), cv2.IMREAD_GRAYSCALE)
-        assert mask.shape == (h, w) and set(np.unique(mask)) <= {0, 255} and (mask == 255).mean() > 0.9
+        assert mask.shape == (h, w) and set(np.unique(mask)) <= {0, 255}
+        assert abs((mask == 255).mean() - frame["valid_fraction"]) < 1e-4
         image = by_name[frame["name"]]
         c = rec.cameras[image.camera_id]
         pin = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height, params=[
@@ -269,6 +270,8 @@ def test_undistorted_exports_put_the_pixels_where_their_cameras_say(dots: tuple,
     worst = check_neus(tmp_path / "neus", rec)
     print(f"distorted neus: max reprojection difference {worst:.2e} px")
     assert worst < 0.01
+    frames = json.loads((tmp_path / "neus" / "cameras.json").read_text())["frames"]
+    assert min(f["valid_fraction"] for f in frames) > 0.9  # barrel distortion: almost every pixel has a source
 
     export(model, images, tmp_path / "ns", "nerfstudio", "--undistort")
     meta = json.loads((tmp_path / "ns" / "transforms.json").read_text())

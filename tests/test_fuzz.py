@@ -17,6 +17,7 @@ SAMPLE = [  # (case name, seed): each class, errors and successes, fast and dens
     ("cmyk_jpeg", 0), ("exif_rotated_jpeg", 0), ("sixteen_bit_png", 0), ("zero_byte_image", 0),
     ("awkward_names", 0), ("--device tpu", 0), ("--set render.rays below-low", 0), ("--set 'nosuch.key=1'", 0),
     ("output is the images folder", 0), ("--set render.rays at-low", 0), ("--database is an image", 0),
+    ("export truncate_model", 1), ("export awkward_names", 0), ("export exif_rotated_jpeg", 2),
 ]
 
 
