@@ -95,8 +95,8 @@ def opencv_params(cam: pycolmap.Camera, fisheye_ok: bool = True, k3_ok: bool = T
     if dist is None:
         raise ColporfError(f"camera {cam.camera_id} ({name}) has a distortion this format cannot express;"
                            " add --undistort to export undistorted images with pinhole cameras")
-    keys = ("k1", "k2", "k3", "k4") if model == "OPENCV_FISHEYE" else ("k1", "k2", "p1", "p2", *dist.keys() - {
-        "k1", "k2", "p1", "p2"})
+    keys = ("k1", "k2", "k3", "k4") if model == "OPENCV_FISHEYE" else \
+        ("k1", "k2", "p1", "p2") + (("k3",) if "k3" in dist else ())
     out = {"fl_x": float(cam.focal_length_x), "fl_y": float(cam.focal_length_y), "cx": float(cam.principal_point_x),
            "cy": float(cam.principal_point_y), "w": int(cam.width), "h": int(cam.height)}
     out.update({k: float(dist.get(k, 0.0)) for k in keys})
@@ -193,9 +193,9 @@ def common_crop(sizes: list[tuple[int, int]]) -> tuple[int, int]:
     w, h = min(s[0] for s in sizes), min(s[1] for s in sizes)
     if w < (1 - MAX_CROP) * max(s[0] for s in sizes) or h < (1 - MAX_CROP) * max(s[1] for s in sizes):
         shown = ", ".join(f"{a}x{b}" for a, b in sorted(set(sizes))[:4])
-        raise ColporfError(f"the images come in sizes too different for one image size ({shown}; portrait and"
-                           " landscape?), and NeuS-family loaders stack them into one array: export a model of"
-                           " each size separately, or use --format nerfstudio")
+        raise ColporfError(f"the images come in sizes too different for one image size ({shown}), and NeuS-family"
+                           " loaders stack them into one array: export a model of each size separately, or use"
+                           " --format nerfstudio")
     if len(set(sizes)) > 1:
         logger.info("images centre-cropped to one size, %dx%d", w, h)
     return w, h
@@ -215,29 +215,48 @@ def write_image(path: Path, pixels: np.ndarray) -> None:
         raise OSError(f"cannot write {path}")
 
 
+def turned(K: np.ndarray, cam_from_world: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """A pinhole camera (K [3 x 3], [R|t]) whose image is turned 90 degrees clockwise: pixel (u, v)
+    of the ``height`` rows tall image moves to (height - v, u), exactly a K and an axis swap."""
+    K2 = np.array([[K[1, 1], 0.0, height - K[1, 2]], [0.0, K[0, 0], K[0, 2]], [0.0, 0.0, 1.0]])
+    return K2, np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ cam_from_world
+
+
 def write_neus(views: list[View], rec: pycolmap.Reconstruction, dst: Path, show_progress: bool) -> None:
-    """``cameras_sphere.npz``, ``image/``, ``mask/``, ``cameras.json`` (see the module docstring)."""
+    """``cameras_sphere.npz``, ``image/``, ``mask/``, ``cameras.json`` (see the module docstring).
+    Images in the other orientation than most (a phone's portrait shots among landscape ones) are
+    turned 90 degrees clockwise, with their cameras, so that all have one size."""
     norm = sphere_of_interest(rec, [v.image_id for v in views])
     scale_mat = np.diag([norm.scale] * 3 + [1.0])
     scale_mat[:3, 3] = norm.centre
-    w, h = common_crop([(v.camera.width, v.camera.height) for v in views])
+    sizes = [(v.camera.width, v.camera.height) for v in views]
+    most = max(set(sizes), key=lambda s: (sizes.count(s), s))
+    turn = [s != most and s == most[::-1] for s in sizes]
+    w, h = common_crop([s[::-1] if t else s for s, t in zip(sizes, turn)])
     mats: dict[str, np.ndarray] = {}
     index = []
     for k, v in enumerate(tqdm(views, desc="undistorting images", disable=not show_progress, dynamic_ncols=True)):
-        ox, oy = (v.camera.width - w) // 2, (v.camera.height - h) // 2
         img, valid = undistort_image(v.source_camera, read_photo(v))
+        K = np.array([[v.camera.focal_length_x, 0.0, v.camera.principal_point_x],
+                      [0.0, v.camera.focal_length_y, v.camera.principal_point_y], [0.0, 0.0, 1.0]])
+        Rt = v.cam_from_world
+        if turn[k]:
+            img, valid = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE), np.rot90(valid, -1)
+            K, Rt = turned(K, Rt, v.camera.height)
+        ox, oy = (img.shape[1] - w) // 2, (img.shape[0] - h) // 2
         write_image(dst / "image" / f"{k:06d}.png", img[oy:oy + h, ox:ox + w])
         write_image(dst / "mask" / f"{k:06d}.png", 255 * valid[oy:oy + h, ox:ox + w].astype(np.uint8))
-        K = np.eye(4)
-        K[0, 0], K[1, 1] = v.camera.focal_length_x, v.camera.focal_length_y
-        K[0, 2] = v.camera.principal_point_x - 0.5 - ox  # integer pixel coordinates are pixel centres
-        K[1, 2] = v.camera.principal_point_y - 0.5 - oy
-        Rt = np.eye(4)
-        Rt[:3] = v.cam_from_world
-        for key, m in (("camera_mat", K), ("world_mat", K @ Rt), ("scale_mat", scale_mat)):
+        K4, Rt4 = np.eye(4), np.eye(4)
+        K4[:3, :3] = K
+        K4[:2, 2] -= [0.5 + ox, 0.5 + oy]  # the crop, and integer pixel coordinates are pixel centres
+        Rt4[:3] = Rt
+        for key, m in (("camera_mat", K4), ("world_mat", K4 @ Rt4), ("scale_mat", scale_mat)):
             mats[f"{key}_{k}"], mats[f"{key}_inv_{k}"] = m, np.linalg.inv(m)
         index.append({"index": k, "file": f"image/{k:06d}.png", "name": v.name, "image_id": v.image_id,
-                      "valid_fraction": round(float(valid.mean()), 4)})
+                      "turned_clockwise": bool(turn[k]), "crop": [int(ox), int(oy)],
+                      "valid_fraction": round(float(valid[oy:oy + h, ox:ox + w].mean()), 4)})
+    if any(turn):
+        logger.info("%d images turned 90 degrees clockwise to %dx%d, like the others", sum(turn), w, h)
     np.savez(dst / "cameras_sphere.npz", **mats)
     (dst / "cameras.json").write_text(json.dumps({"size": [w, h], "frames": index}, indent=1))
 

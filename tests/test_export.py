@@ -127,8 +127,10 @@ def check_neus(out: Path, rec: pycolmap.Reconstruction) -> float:
             c.focal_length_x, c.focal_length_y, c.principal_point_x, c.principal_point_y])
         xyz, _ = colmap_projections(rec, image.image_id)
         x_cam = xyz @ image.cam_from_world().rotation.matrix().T + image.cam_from_world().translation
-        crop = np.array([(c.width - w) // 2, (c.height - h) // 2])
-        expected = pin.img_from_cam(x_cam) - 0.5 - crop  # COLMAP's pixel corners -> NeuS's pixel centres
+        expected = pin.img_from_cam(x_cam)
+        if frame["turned_clockwise"]:  # the image turned 90 degrees clockwise: (u, v) -> (height - v, u)
+            expected = np.stack([c.height - expected[:, 1], expected[:, 0]], 1)
+        expected -= 0.5 + np.array(frame["crop"])  # COLMAP's pixel corners -> NeuS's pixel centres
         worst = max(worst, float(np.abs(neus_project(K, pose, scale, xyz) - expected).max()))
     return worst
 
@@ -169,14 +171,16 @@ def test_bundled_scene_round_trips(tmp_path: Path):
 
 def dot_project(root: Path, seed: int = 0) -> tuple[Path, Path, dict[str, np.ndarray]]:
     """The bundled model's poses and points with a strongly distorted OPENCV camera per image
-    (focal lengths scattered by 2 %), and images of Gaussian dots drawn exactly where COLMAP
-    projects well-separated 3D points (returned by image name)."""
+    (focal lengths scattered by 2 %, every fourth image portrait, as phones mix them), and images of
+    Gaussian dots drawn exactly where COLMAP projects well-separated 3D points (returned by image
+    name)."""
     rng = np.random.default_rng(seed)
     src = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     rec = pycolmap.Reconstruction()
-    for image in sorted(src.images.values(), key=lambda im: im.name):
+    for k, image in enumerate(sorted(src.images.values(), key=lambda im: im.name)):
         f = 300.0 * (1 + rng.uniform(-0.02, 0.02))
-        cam = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[f, f * 1.001, 161.5, 119.0, *DISTORTION])
+        w, h, cx, cy = (240, 320, 119.0, 161.5) if k % 4 == 3 else (320, 240, 161.5, 119.0)
+        cam = pycolmap.Camera(model="OPENCV", width=w, height=h, params=[f, f * 1.001, cx, cy, *DISTORTION])
         cam.camera_id = image.image_id
         rec.add_camera_with_trivial_rig(cam)
         rec.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=cam.camera_id,
@@ -186,19 +190,21 @@ def dot_project(root: Path, seed: int = 0) -> tuple[Path, Path, dict[str, np.nda
     (root / "sparse").mkdir(parents=True)
     rec.write_binary(str(root / "sparse"))
     (root / "images").mkdir()
-    vv, uu = np.mgrid[0:240, 0:320] + 0.5
     drawn = {}
     for image_id in rec.reg_image_ids():
+        cam = rec.cameras[rec.images[image_id].camera_id]
+        size = np.array([cam.width, cam.height])
         xyz, uv = colmap_projections(rec, image_id)
         chosen: list[int] = []
         for k in rng.permutation(len(uv)):
-            if np.all((uv[k] > 8) & (uv[k] < [312, 232])) and all(np.linalg.norm(uv[k] - uv[c]) > 12 for c in chosen):
+            if np.all((uv[k] > 8) & (uv[k] < size - 8)) and all(np.linalg.norm(uv[k] - uv[c]) > 12 for c in chosen):
                 chosen.append(k)
-        img = np.zeros((240, 320))
+        vv, uu = np.mgrid[0:cam.height, 0:cam.width] + 0.5
+        img = np.zeros((cam.height, cam.width))
         for q in uv[chosen]:
             img += np.exp(-((uu - q[0]) ** 2 + (vv - q[1]) ** 2) / (2 * SIGMA ** 2))
         name = rec.images[image_id].name
-        assert name.endswith(".png")  # lossless, like the undistorter's output of it
+        assert name.endswith(".png")  # lossless
         cv2.imwrite(str(root / "images" / name), np.repeat(np.round(255 * img.clip(0, 1))[..., None], 3, 2).astype(np.uint8))
         drawn[name] = xyz[chosen]
     return root / "sparse", root / "images", drawn
@@ -230,7 +236,8 @@ def dots(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str
 
 
 def test_distorted_cameras_round_trip_with_their_distortion(dots: tuple, tmp_path: Path):
-    """nerfstudio and instant-ngp keep OPENCV distortion; per-frame intrinsics for per-image cameras."""
+    """nerfstudio and instant-ngp keep OPENCV distortion; per-frame intrinsics (and sizes) for
+    per-image cameras."""
     model, images, _ = dots
     rec = pycolmap.Reconstruction(str(model))
     for fmt in ("nerfstudio", "instant-ngp"):
@@ -272,6 +279,7 @@ def test_undistorted_exports_put_the_pixels_where_their_cameras_say(dots: tuple,
     assert worst < 0.01
     frames = json.loads((tmp_path / "neus" / "cameras.json").read_text())["frames"]
     assert min(f["valid_fraction"] for f in frames) > 0.9  # barrel distortion: almost every pixel has a source
+    assert sum(f["turned_clockwise"] for f in frames) == len(frames) // 4  # the portrait images, to one size
 
     export(model, images, tmp_path / "ns", "nerfstudio", "--undistort")
     meta = json.loads((tmp_path / "ns" / "transforms.json").read_text())
