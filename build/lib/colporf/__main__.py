@@ -1,5 +1,0 @@
-"""``python -m colporf``: the same command line as ``colporf``."""
-
-from .cli import run
-
-run()

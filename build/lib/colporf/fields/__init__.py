@@ -1,1 +1,0 @@
-"""Neural fields: the SDF + colour field of the scene, and the pose / intrinsics residual fields."""
