@@ -106,6 +106,15 @@ def check_transforms(out: Path, rec: pycolmap.Reconstruction) -> tuple[dict, flo
     return meta, worst
 
 
+def round_trip(model: Path, images: Path, out: Path, fmt: str, rec: pycolmap.Reconstruction, scene: str) -> dict:
+    """Export a transforms.json format and check it within 0.01 px of COLMAP; its contents."""
+    export(model, images, out, fmt)
+    meta, worst = check_transforms(out, rec)
+    print(f"{scene} {fmt}: max reprojection difference {worst:.2e} px")
+    assert worst < 0.01, (fmt, worst)
+    return meta
+
+
 def check_neus(out: Path, rec: pycolmap.Reconstruction) -> float:
     """Max difference (px) of the NeuS cameras' projections against COLMAP's camera without its
     distortion (what the images were undistorted into), in the exported (cropped) images."""
@@ -141,10 +150,7 @@ def test_bundled_scene_round_trips(tmp_path: Path):
     before = tree_hashes(BUNDLED)
     rec = pycolmap.Reconstruction(str(model))
     for fmt in ("nerfstudio", "instant-ngp"):
-        export(model, images, tmp_path / fmt, fmt)
-        meta, worst = check_transforms(tmp_path / fmt, rec)
-        print(f"bundled {fmt}: max reprojection difference {worst:.2e} px")
-        assert worst < 0.01, (fmt, worst)
+        meta = round_trip(model, images, tmp_path / fmt, fmt, rec, "bundled")
         assert "fl_x" in meta and "k1" in meta and "fl_x" not in meta["frames"][0]  # one camera: shared
     ns = json.loads((tmp_path / "nerfstudio" / "transforms.json").read_text())
     assert ns["camera_model"] == "OPENCV"
@@ -241,10 +247,7 @@ def test_distorted_cameras_round_trip_with_their_distortion(dots: tuple, tmp_pat
     model, images, _ = dots
     rec = pycolmap.Reconstruction(str(model))
     for fmt in ("nerfstudio", "instant-ngp"):
-        export(model, images, tmp_path / fmt, fmt)
-        meta, worst = check_transforms(tmp_path / fmt, rec)
-        print(f"distorted {fmt}: max reprojection difference {worst:.2e} px")
-        assert worst < 0.01, (fmt, worst)
+        meta = round_trip(model, images, tmp_path / fmt, fmt, rec, "distorted")
         assert "fl_x" not in meta and {"fl_x", "k1", "k2", "p1", "p2"} <= set(meta["frames"][0])
         assert meta["frames"][0]["k1"] == DISTORTION[0]
 
