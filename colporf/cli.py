@@ -173,7 +173,7 @@ def mesh(out_dir: Path, resolution: int, quiet: bool, verbose: bool) -> None:
 @click.option("--format", "fmt", type=click.Choice(["neus", "nerfstudio", "instant-ngp"]), required=True,
               help="neus: cameras_sphere.npz + undistorted images; nerfstudio / instant-ngp: transforms.json.")
 @click.option("--undistort", is_flag=True,
-              help="Undistorted images with pinhole cameras (COLMAP's undistorter; always for neus).")
+              help="Write each photo resampled into its camera without the distortion, with masks (always for neus).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT_DIR if it exists (only once the new one is complete).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")

@@ -1,9 +1,10 @@
-"""Hostile projects for ``colporf refine``: mutations of the bundled scene, and the judge of each run.
+"""Hostile projects for ``colporf refine`` and ``colporf export``: mutations of the bundled scene,
+and the judge of each run.
 
 A case mutates a fresh copy of the bundled project (model files, database, images) or the command
-line, runs ``colporf refine`` with a short budget as a subprocess, and is judged: success (and
-then a valid model with the input's images) or exactly one ``colporf: error:`` line and a non-zero
-exit. Failures: a traceback, an internal error, several or no error lines, a hang (timeout), a
+line, runs ``colporf refine`` with a short budget (or ``colporf export``, class ``export``) as a
+subprocess, and is judged: success (and then a valid model, or valid camera files, for the input's
+images) or exactly one ``colporf: error:`` line and a non-zero exit. Failures: a traceback, an internal error, several or no error lines, a hang (timeout), a
 crash (killed by a signal), a modified input (every input file hashed before and after), a half
 output (OUT_DIR or its run folder left after a failure), an invalid output after a success.
 
@@ -49,7 +50,7 @@ Rng = np.random.Generator
 @dataclass
 class Case:
     """One mutation: ``mutate(project, out, rng)`` changes the copy and returns the argv after
-    ``colporf refine`` (``default_argv`` for most)."""
+    ``colporf VERB`` (``default_argv`` for most refine cases)."""
 
     cls: str  # model | database | images | arguments | export
     name: str
