@@ -182,7 +182,7 @@ def undistort_image(cam: pycolmap.Camera, img: np.ndarray, step: int = GRID, row
         map_xy[r:r + rows] = np.where(v[..., None], m - 0.5, -1.0)  # cv2 puts pixel centres at integers
         valid[r:r + rows] = v
     # Lanczos: the dots of tests/test_export.py come out 0.009 px (mean) from where the cameras put
-    # them, against 0.018 bilinear (COLMAP's undistorter) and 0.026 bicubic; 0.003 is the measurement's own
+    # them, against 0.017 bilinear (COLMAP's undistorter) and 0.027 bicubic; 0.003 is the measurement's own
     out = cv2.remap(img, map_xy, None, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REPLICATE)
     out[~valid] = 0
     return out, valid
