@@ -23,7 +23,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -205,6 +206,19 @@ def _db(p: Path) -> Path:
     return p / "database.db"
 
 
+@contextmanager
+def _connect(db: Path) -> Iterator[sqlite3.Connection]:
+    """A connection committed and closed at the end of the block. sqlite3's own context manager only
+    commits: a connection the garbage collector closes later, while colporf runs, checkpoints its
+    WAL into the database then, and the judge counts that as a modified input (seen once in 76)."""
+    con = sqlite3.connect(db)
+    try:
+        with con:
+            yield con
+    finally:
+        con.close()
+
+
 def truncate_database(p: Path, out: Path, rng: Rng) -> list[str]:
     data = _db(p).read_bytes()
     _db(p).write_bytes(data[: int(rng.integers(0, len(data)))])
@@ -220,7 +234,7 @@ def flip_database_bytes(p: Path, out: Path, rng: Rng) -> list[str]:
 
 
 def drop_table(p: Path, out: Path, rng: Rng) -> list[str]:
-    with sqlite3.connect(_db(p)) as con:
+    with _connect(_db(p)) as con:
         tables = sorted(r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
                         if not r[0].startswith("sqlite_"))
         con.execute(f"DROP TABLE {rng.choice(tables)}")
@@ -229,7 +243,7 @@ def drop_table(p: Path, out: Path, rng: Rng) -> list[str]:
 
 def foreign_sqlite(p: Path, out: Path, rng: Rng) -> list[str]:
     _db(p).unlink()
-    with sqlite3.connect(_db(p)) as con:
+    with _connect(_db(p)) as con:
         con.execute("CREATE TABLE images (x TEXT)")
     return default_argv(p, out)
 
@@ -279,7 +293,7 @@ def inliers_out_of_range(p: Path, out: Path, rng: Rng) -> list[str]:
 
 def renamed_database_images(p: Path, out: Path, rng: Rng) -> list[str]:
     n = int(rng.integers(1, 25))
-    with sqlite3.connect(_db(p)) as con:
+    with _connect(_db(p)) as con:
         con.execute(f"UPDATE images SET name = 'x_' || name WHERE image_id <= {n}")
     return default_argv(p, out)
 
@@ -408,7 +422,7 @@ def awkward_names(p: Path, out: Path, rng: Rng) -> list[str]:
     sub-folders."""
     rec = pycolmap.Reconstruction(str(p / "sparse" / "0"))
     names = ["a photo ", "façade é", "日本", "sub dir/x y", "'quote'", "semi;colon", "hash#", "-dash"]
-    with sqlite3.connect(_db(p)) as con:
+    with _connect(_db(p)) as con:
         for image_id in rng.choice(sorted(rec.images), int(rng.integers(1, 8)), replace=False):
             image = rec.images[int(image_id)]
             new = f"{rng.choice(names)}{image_id}.png"
