@@ -124,7 +124,8 @@ def check_neus(out: Path, rec: pycolmap.Reconstruction) -> float:
     assert len(cams) == len(index["frames"]) == rec.num_reg_images()
     by_name = {im.name: im for im in rec.images.values()}
     worst = 0.0
-    for (K, pose, scale), frame in zip(cams, index["frames"]):
+    for k, ((K, pose, scale), frame) in enumerate(zip(cams, index["frames"])):
+        assert frame["file"] == f"image/{k:06d}.png"  # NeuS pairs world_mat_k with the k-th of sorted image/*.png
         img = cv2.imread(str(out / frame["file"]))
         assert img.shape[:2] == (h, w)
         mask = cv2.imread(str(out / "mask" / Path(frame["file"]).name), cv2.IMREAD_GRAYSCALE)
