@@ -327,3 +327,15 @@ def test_export_errors_are_one_line(dots: tuple, tmp_path: Path):
     export(model, images, out, "instant-ngp", "--overwrite")
     assert "aabb_scale" in json.loads((out / "transforms.json").read_text())
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_rotation_between_any_two_directions():
+    """instant-ngp's up vector is turned to +z by the smallest rotation, also from straight down."""
+    from colporf.export import rotation_between
+
+    rng = np.random.default_rng(0)
+    z = np.array([0.0, 0.0, 1.0])
+    for a in [*rng.normal(size=(20, 3)), -z, z, np.array([0.0, 1e-9, -1.0])]:
+        R = rotation_between(a, z)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
+        assert np.allclose(R @ (a / np.linalg.norm(a)), z, atol=1e-6), a
