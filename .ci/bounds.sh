@@ -3,7 +3,7 @@
 #  - Always: the lowest pycolmap, numpy and opencv-python-headless we accept, installed into a
 #    separate folder (.bounds/lowest) that shadows .venv's copies (torch, open3d ... come from
 #    .venv), then the tests of everything they touch: COLMAP IO, geometry, the exports (pycolmap's
-#    undistorter, OpenCV image IO).
+#    camera models, OpenCV image IO and resampling).
 #  - BOUNDS_TORCH=VERSION (e.g. 2.4.1): a fresh venv (.bounds/venv) with that torch from the
 #    registry (a CUDA build there: ~2.5 GB), then `pip install -e .`, which must keep that torch,
 #    then the unit and end-to-end tests on it. Not run by CI (the download); see README.

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from . import ColporfError, logger
 from .cameras import checked_unprojection
-from .colmap_io import read_model
+from .colmap_io import pinhole_params, read_model
 from .rundir import RunDir, StopSignals, check_overlap, produce
 from .scene import Normalisation, fit_normalisation
 from .workspace import check_images, registered_ids
@@ -133,8 +133,8 @@ def sphere_of_interest(rec: pycolmap.Reconstruction, ids: list[int]) -> Normalis
 
 def pinhole(cam: pycolmap.Camera) -> pycolmap.Camera:
     """The camera without its distortion: same focal lengths, principal point and size."""
-    out = pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
-                          params=[cam.focal_length_x, cam.focal_length_y, cam.principal_point_x, cam.principal_point_y])
+    f, c = pinhole_params(cam)
+    out = pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height, params=[*f, *c])
     out.camera_id = cam.camera_id
     return out
 
