@@ -61,6 +61,18 @@ class FeatureConfig:
 
 
 @dataclass
+class KeypointConfig:
+    adjust: bool = True  # keypoint adjustment of the denser tracks before the BA, kept if the held-out pairs agree
+    descriptor: Literal["ncc", "orientations"] = "ncc"  # intensity windows, or pooled gradient orientations
+    patch: int = 7  # side of the intensity window (px of the stored images, <= render.max_image_size)
+    max_offset: float = 4.0  # bound on a keypoint's move (stored px)
+    iters: int = 20  # Levenberg-Marquardt iterations
+    cauchy: float = 0.5  # scale of the Cauchy loss on the descriptor distance (unit descriptors: 0..2)
+    min_contrast: float = 0.01  # intensity std (0-1) below which a window is textureless and stays
+    chunk: int = 50000  # keypoints per sub-problem (whole tracks; memory ~ 30 kB per keypoint)
+
+
+@dataclass
 class FieldConfig:
     kind: Literal["grid", "triplane", "mlp"] = "grid"  # dense multi-resolution grid, K-Planes tri-planes,
     # or the paper's NeuS MLP
@@ -119,6 +131,7 @@ class RefineConfig:
     pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
+    keypoints: KeypointConfig = dataclasses.field(default_factory=KeypointConfig)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
@@ -179,6 +192,8 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "features.match_budget": (1, INF), "features.chunk_images": (1, 10**6), "features.chunk_pairs": (1, 10**6),
     "features.min_images": (1, INF), "features.min_obs_focal": (0, INF), "features.min_obs_distortion": (0, INF),
     "features.max_rounds": (1, 100), "features.threads": (1, 1024),
+    "keypoints.patch": (3, 31), "keypoints.max_offset": (0.1, 16), "keypoints.iters": (1, 1000),
+    "keypoints.cauchy": (1e-3, 10), "keypoints.min_contrast": (0, 1), "keypoints.chunk": (1, 10**7),
     "field.resolutions": (2, 1024), "field.channels": (1, 64), "field.plane_resolutions": (2, 8192),
     "field.plane_channels": (1, 64), "field.hidden": (1, 4096), "field.geo_features": (1, 1024),
     "field.coarse_to_fine": (0, 1), "field.sphere_radius": (0.01, 0.99), "field.init_variance": (-1, 1),

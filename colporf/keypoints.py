@@ -1,0 +1,378 @@
+"""Keypoint adjustment: sub-pixel tracks before the bundle adjustment.
+
+A bundle adjustment is only as good as its measurements, and SIFT keypoints carry 0.3-1 px of
+noise. Pixel-Perfect SfM (Lindenberger et al., ICCV 2021) moves all keypoints of a track jointly
+so that a dense feature agrees across it, before the BA. This is that idea, written for our CPU
+budget on torch:
+
+- **tracks** are the connected components of the verified-match graph, split greedily (strongest
+  pairs first) where one image would appear twice;
+- each track's best-connected keypoint is its **reference** and stays fixed (the gauge: a track
+  that slides as a whole agrees with itself just as well); every other keypoint moves, at most
+  ``max_offset`` px, to where its descriptor matches the reference's. With the reference fixed,
+  each keypoint is its own 2-parameter problem, so all keypoints of a sub-problem are solved at
+  once by a batched Levenberg-Marquardt on a Cauchy loss (finite-difference Jacobians, bicubic
+  sampling so the cost is smooth below a pixel);
+- descriptors are weight-free: ``ncc``, a ``patch`` x ``patch`` window of intensities normalised
+  to zero mean and unit norm (so gain and offset between photos do not matter), or
+  ``orientations``, soft-binned gradient orientations pooled on a 3x3 grid (a dense-SIFT-like
+  descriptor, less sensitive to the small warps between views);
+- a keypoint whose window has no texture (intensity spread below ``min_contrast``), which does not
+  converge, or that ends on the bound is left where it was: nothing moves without evidence.
+
+Memory: only a window around each tracked keypoint of the images colporf already keeps (<= 1600
+px), as uint8; no dense feature map of a whole image is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import torch
+import torch.nn.functional as F
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from tqdm import tqdm
+
+from . import logger
+from .colmap_io import ImageStore, Matches
+from .config import KeypointConfig
+
+ORIENTATIONS = 8  # gradient orientation bins of the ``orientations`` descriptor
+GRID_STEP = 2.0  # px between the 3x3 sampling points of the ``orientations`` descriptor
+POOL_SIGMA = 1.0  # px: Gaussian pooling of the orientation maps
+MAX_WARP = 1.5  # bound on the scale ratio between a keypoint's SIFT frame and its reference's
+
+
+@dataclass
+class Tracks:
+    """Keypoints in tracks (nodes sorted by track), each track's fixed reference."""
+
+    image: np.ndarray  # [K] index of the node's image in ``Matches``' image order
+    keypoint: np.ndarray  # [K] keypoint index in its image
+    track: np.ndarray  # [K] track id, non-decreasing
+    reference: np.ndarray  # [K] node index of the track's reference
+
+    @property
+    def num_tracks(self) -> int:
+        return int(self.track.max()) + 1 if len(self.track) else 0
+
+
+def _greedy_split(nodes: np.ndarray, image: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Track labels of ``nodes`` (a component where an image appears twice) from its ``edges``,
+    taken in order: two partial tracks are joined only if they share no image (union-find)."""
+    local = {n: k for k, n in enumerate(nodes.tolist())}
+    parent = list(range(len(nodes)))
+    members = [{int(image[n])} for n in nodes]
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for a, b in edges.tolist():
+        ra, rb = root(local[a]), root(local[b])
+        if ra == rb or not members[ra].isdisjoint(members[rb]):
+            continue
+        if len(members[ra]) < len(members[rb]):
+            ra, rb = rb, ra
+        parent[rb] = ra
+        members[ra] |= members[rb]
+        members[rb] = set()
+    return np.array([root(k) for k in range(len(nodes))])
+
+
+def build_tracks(matches: Matches, image_ids: list[int]) -> tuple[Tracks, np.ndarray]:
+    """Tracks of the verified matches, and their edges ([E x 2] node indices, both in one track)."""
+    pos = {i: k for k, i in enumerate(image_ids)}
+    counts = np.array([len(matches.keypoints.get(i, ())) for i in image_ids], np.int64)
+    base = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    keys, strength = [], []
+    for (a, b), idx in zip(matches.pairs, matches.index):
+        keys.append(np.stack([base[pos[a]] + idx[:, 0], base[pos[b]] + idx[:, 1]], 1))
+        strength.append(np.full(len(idx), len(idx)))
+    if not keys:
+        empty = np.zeros(0, np.int64)
+        return Tracks(empty, empty, empty, empty), np.zeros((0, 2), np.int64)
+    order = np.argsort(-np.concatenate(strength), kind="stable")  # strongest pairs first
+    unique, edges = np.unique(np.concatenate(keys)[order], return_inverse=True)
+    edges = edges.reshape(-1, 2)
+    image = np.searchsorted(base, unique, side="right") - 1
+    keypoint = unique - base[image]
+    n = len(unique)
+    adjacency = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, label = connected_components(adjacency, directed=False)
+    # components where an image appears twice: split them on their own edges
+    per_image = label.astype(np.int64) * len(image_ids) + image
+    _, first, seen = np.unique(per_image, return_index=True, return_counts=True)
+    bad = np.zeros(label.max() + 1, bool)
+    bad[label[first[seen > 1]]] = True
+    if bad.any():
+        label = label.astype(np.int64)
+        nxt = label.max() + 1
+        bad_edges = edges[bad[label[edges[:, 0]]]]
+        comp_of_edge = label[bad_edges[:, 0]]
+        edge_order = np.argsort(comp_of_edge, kind="stable")
+        bad_edges, comp_of_edge = bad_edges[edge_order], comp_of_edge[edge_order]
+        cuts = np.flatnonzero(np.diff(comp_of_edge)) + 1
+        for part in np.split(bad_edges, cuts):
+            comp_nodes = np.unique(part)
+            sub = _greedy_split(comp_nodes, image, part)
+            _, sub = np.unique(sub, return_inverse=True)
+            label[comp_nodes] = nxt + sub
+            nxt += sub.max() + 1
+    edges = edges[label[edges[:, 0]] == label[edges[:, 1]]]
+    degree = np.bincount(edges.ravel(), minlength=n)
+    keep = degree > 0  # a node cut off by the split is in no track
+    node_order = np.lexsort((-degree, label))
+    node_order = node_order[keep[node_order]]
+    new_index = np.full(n, -1)
+    new_index[node_order] = np.arange(len(node_order))
+    _, track = np.unique(label[node_order], return_inverse=True)
+    first_of_track = np.concatenate([[0], np.flatnonzero(np.diff(track)) + 1])
+    reference = first_of_track[track]  # sorted by degree within a track: the first is the best connected
+    tracks = Tracks(image[node_order], keypoint[node_order], track, reference)
+    return tracks, new_index[edges]
+
+
+def read_shapes(database: Path, image_ids: list[int]) -> dict[int, np.ndarray]:
+    """Each keypoint's local frame [K x 2 x 2] (COLMAP's affine shape: columns scale the x and y axes
+    of the feature), from a workspace database; identity where the database stores positions only."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        raw = {i: db.read_keypoints(i).astype(np.float64) for i in image_ids if db.exists_keypoints(i)}
+    finally:
+        db.close()
+    shapes = {}
+    for i, kp in raw.items():
+        if kp.shape[1] >= 6:
+            shapes[i] = kp[:, 2:6].reshape(-1, 2, 2)
+        elif kp.shape[1] == 4:  # scale, orientation
+            c, s = np.cos(kp[:, 3]) * kp[:, 2], np.sin(kp[:, 3]) * kp[:, 2]
+            shapes[i] = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+        else:
+            shapes[i] = np.broadcast_to(np.eye(2), (len(kp), 2, 2)).copy()
+    return shapes
+
+
+def relative_warps(tracks: Tracks, shapes: list[np.ndarray], scale: np.ndarray) -> np.ndarray:
+    """[K x 2 x 2]: maps the reference's window offsets (stored px) onto each node's, from the SIFT
+    frames (rotation and scale between the views); singular values clamped to ``MAX_WARP``, a frame
+    that is degenerate gives the identity."""
+    base = np.concatenate([[0], np.cumsum([len(a) for a in shapes])[:-1]]).astype(np.int64)
+    A = np.concatenate(shapes)[base[tracks.image] + tracks.keypoint]
+    A = A / scale[tracks.image].mean(1)[:, None, None]  # full-resolution px -> stored px
+    ok = np.abs(np.linalg.det(A)) > 1e-9
+    A[~ok] = np.eye(2)
+    M = A @ np.linalg.inv(A[tracks.reference])
+    u, sv, vt = np.linalg.svd(M)
+    M = u @ (np.clip(sv, 1 / MAX_WARP, MAX_WARP)[..., None] * vt)
+    M[~(ok & ok[tracks.reference])] = np.eye(2)
+    return M
+
+
+def _gray(images: ImageStore, k: int) -> np.ndarray:
+    w, h = images.sizes[k]
+    rgb = images.pixels[images.offsets[k]:images.offsets[k] + w * h].reshape(h, w, 3)
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def crop_radius(conf: KeypointConfig) -> int:
+    """Half the side of the stored window: the bound, the descriptor's reach, the finite-difference
+    step, the bicubic support and (orientations) the gradient and pooling support."""
+    reach = MAX_WARP * (conf.patch // 2 if conf.descriptor == "ncc" else GRID_STEP) + (
+        0 if conf.descriptor == "ncc" else 3 * POOL_SIGMA + 1)
+    return int(np.ceil(conf.max_offset + reach + 0.5 + 2))
+
+
+def extract_windows(images: ImageStore, tracks: Tracks, uv: np.ndarray, radius: int,
+                    show_progress: bool) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 windows [K x W x W] around every node, and each window's origin in its stored image
+    (array coordinates: pixel (col, row) has its centre at (col, row)); outside the image is edge-
+    replicated, which the contrast check and the bound keep harmless."""
+    side = 2 * radius + 1
+    windows = np.empty((len(uv), side, side), np.uint8)
+    origin = np.empty((len(uv), 2), np.int64)
+    by_image = np.argsort(tracks.image, kind="stable")
+    cuts = np.flatnonzero(np.diff(tracks.image[by_image])) + 1
+    ar = np.arange(side)
+    for nodes in tqdm(np.split(by_image, cuts), desc="keypoint windows", unit="image", disable=not show_progress,
+                      dynamic_ncols=True):
+        if not len(nodes):
+            continue
+        k = int(tracks.image[nodes[0]])
+        gray = np.pad(_gray(images, k), radius + 1, mode="edge")
+        xy = uv[nodes] / images.scale[k] - 0.5  # COLMAP coordinates -> stored array coordinates
+        o = np.floor(xy).astype(np.int64) - radius
+        origin[nodes] = o
+        rows = (o[:, 1, None] + radius + 1 + ar)[:, :, None]
+        cols = (o[:, 0, None] + radius + 1 + ar)[:, None, :]
+        windows[nodes] = gray[rows.clip(0, gray.shape[0] - 1), cols.clip(0, gray.shape[1] - 1)]
+    return windows, origin
+
+
+def _orientation_maps(windows: torch.Tensor) -> torch.Tensor:
+    """[K x 8 x W x W]: gradient magnitude soft-binned by orientation, Gaussian-pooled."""
+    sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
+    kernels = torch.stack([sobel, sobel.T])[:, None]
+    g = F.conv2d(F.pad(windows, (1, 1, 1, 1), mode="replicate"), kernels)
+    mag, ang = g.norm(dim=1, keepdim=True), torch.atan2(g[:, 1:2], g[:, 0:1])
+    bins = torch.arange(ORIENTATIONS, dtype=windows.dtype) * (2 * np.pi / ORIENTATIONS)
+    diff = torch.remainder(ang - bins[None, :, None, None] + np.pi, 2 * np.pi) - np.pi
+    maps = mag * (1 - diff.abs() * (ORIENTATIONS / (2 * np.pi))).clamp_min(0)
+    r = int(np.ceil(3 * POOL_SIGMA))
+    x = torch.arange(-r, r + 1, dtype=windows.dtype)
+    gauss = torch.exp(-0.5 * (x / POOL_SIGMA) ** 2)
+    gauss = gauss / gauss.sum()
+    c = ORIENTATIONS
+    maps = F.conv2d(F.pad(maps, (r, r, 0, 0), mode="replicate"), gauss.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return F.conv2d(F.pad(maps, (0, 0, r, r), mode="replicate"), gauss.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+
+
+class Describer:
+    """Descriptors of sub-problem nodes at positions inside their windows (array coordinates)."""
+
+    def __init__(self, windows: np.ndarray, conf: KeypointConfig, warps: np.ndarray | None = None):
+        w = torch.from_numpy(windows).float()[:, None] / 255.0
+        self.side = windows.shape[-1]
+        self.ncc = conf.descriptor == "ncc"
+        self.maps = w if self.ncc else _orientation_maps(w)
+        if self.ncc:
+            r = torch.arange(conf.patch, dtype=torch.float32) - (conf.patch - 1) / 2
+        else:
+            r = torch.tensor([-GRID_STEP, 0.0, GRID_STEP])
+        gy, gx = torch.meshgrid(r, r, indexing="ij")
+        grid = torch.stack([gx.ravel(), gy.ravel()], -1)  # [G x 2], the reference's window
+        eye = np.broadcast_to(np.eye(2), (len(windows), 2, 2))
+        M = torch.from_numpy(np.asarray(eye if warps is None else warps, np.float32))
+        self.grid = grid @ M.transpose(1, 2)  # [K x G x 2]: each node's window, warped onto the reference's
+
+    def raw(self, xy: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        """[n x D] samples of the maps at ``xy`` [n x 2] of ``nodes`` (all when None)."""
+        maps, grid = (self.maps, self.grid) if nodes is None else (self.maps[nodes], self.grid[nodes])
+        pts = (xy[:, None, :] + grid) * (2.0 / (self.side - 1)) - 1.0
+        return F.grid_sample(maps, pts[:, :, None, :], mode="bicubic", align_corners=True).flatten(1)
+
+    def __call__(self, xy: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        """[n x D] unit descriptors at ``xy`` [n x 2] of ``nodes`` (all when None)."""
+        d = self.raw(xy, nodes)
+        if self.ncc:
+            d = d - d.mean(1, keepdim=True)
+        return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+
+def contrast(windows: np.ndarray, xy: torch.Tensor, patch: int) -> torch.Tensor:
+    """Intensity spread (std, 0-1 units) of a ``patch`` x ``patch`` window around each ``xy``."""
+    return Describer(windows, KeypointConfig(descriptor="ncc", patch=patch)).raw(xy).std(1)
+
+
+def _cauchy(s2: torch.Tensor, c2: float) -> torch.Tensor:
+    return c2 * torch.log1p(s2 / c2)
+
+
+def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable: torch.Tensor,
+          conf: KeypointConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Offsets [n x 2] (stored px) of the nodes of one sub-problem and which converged.
+
+    Each movable node minimises rho(|d(x + delta) - d_ref|^2) (Cauchy, scale ``conf.cauchy``) over
+    delta, |delta| <= ``max_offset``; batched Levenberg-Marquardt with a per-node damping."""
+    c2, h = conf.cauchy ** 2, 0.25
+    target = desc(start[reference], reference)  # the reference's descriptor, for every node
+    delta = torch.zeros_like(start)
+    lam = torch.full((len(start),), 1e-2)
+    ex, ey = torch.tensor([h, 0.0]), torch.tensor([0.0, h])
+
+    def cost_at(d: torch.Tensor) -> torch.Tensor:
+        r = desc(start + d) - target
+        return _cauchy((r * r).sum(1), c2)
+
+    cost = cost_at(delta)
+    for _ in range(conf.iters):
+        x = start + delta
+        d0 = desc(x)
+        jx = (desc(x + ex) - desc(x - ex)) / (2 * h)
+        jy = (desc(x + ey) - desc(x - ey)) / (2 * h)
+        r = d0 - target
+        w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
+        H = torch.stack([torch.stack([(jx * jx).sum(1), (jx * jy).sum(1)], -1),
+                         torch.stack([(jx * jy).sum(1), (jy * jy).sum(1)], -1)], -2) * w[:, None, None]
+        g = torch.stack([(jx * r).sum(1), (jy * r).sum(1)], -1) * w[:, None]
+        # isotropic damping: along an edge (one flat direction of H) the step stays small
+        damp = (lam * (H[:, 0, 0] + H[:, 1, 1]).clamp_min(1e-12) / 2)[:, None, None] * torch.eye(2)
+        step = -torch.linalg.solve(H + damp, g[..., None])[..., 0]
+        trial = delta + step
+        norm = trial.norm(dim=1, keepdim=True)
+        trial = trial * (conf.max_offset / norm).clamp(max=1.0)
+        trial_cost = cost_at(trial)
+        better = (trial_cost < cost) & movable
+        delta = torch.where(better[:, None], trial, delta)
+        cost = torch.where(better, trial_cost, cost)
+        lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-6, 1e6)
+        if not movable[lam < 1e5].any():
+            break
+    converged = movable & (delta.norm(dim=1) < conf.max_offset - 1e-3) & (cost < c2)
+    return torch.where(converged[:, None], delta, torch.zeros_like(delta)), converged
+
+
+def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, images: ImageStore, image_ids: list[int],
+                     conf: KeypointConfig, show_progress: bool) -> tuple[dict[int, np.ndarray], dict]:
+    """Adjusted keypoints (image id -> [K x 2] COLMAP coordinates, full resolution; every keypoint,
+    moved or not) of the images in ``images`` (``image_ids`` order), and KA's figures. ``shapes``
+    (:func:`read_shapes`) turn each window into its reference's frame; None: windows as they are."""
+    t0 = time.perf_counter()
+    tracks, _ = build_tracks(matches, image_ids)
+    uv = np.zeros((len(tracks.image), 2))
+    for k, i in enumerate(image_ids):
+        sel = tracks.image == k
+        if sel.any():
+            uv[sel] = matches.keypoints[i][tracks.keypoint[sel]]
+    radius = crop_radius(conf)
+    windows, origin = extract_windows(images, tracks, uv, radius, show_progress)
+    xy = uv / images.scale[tracks.image] - 0.5 - origin  # node position inside its window
+    warps = None if shapes is None else relative_warps(
+        tracks, [shapes.get(i, np.zeros((len(matches.keypoints.get(i, ())), 2, 2))) for i in image_ids], images.scale)
+    offsets = np.zeros_like(uv)
+    moved = np.zeros(len(uv), bool)
+    bounds = np.flatnonzero(np.diff(tracks.track)) + 1  # sub-problems are whole tracks
+    starts = np.concatenate([[0], bounds])
+    chunks = []
+    begin = 0
+    for s in starts.tolist() + [len(uv)]:
+        if s - begin >= conf.chunk or s == len(uv):
+            if s > begin:
+                chunks.append((begin, s))
+            begin = s
+    for begin, end in tqdm(chunks, desc="keypoint adjustment", unit="chunk", disable=not show_progress,
+                           dynamic_ncols=True):
+        sl = slice(begin, end)
+        start = torch.from_numpy(xy[sl]).float()
+        textured = contrast(windows[sl], start, conf.patch) >= conf.min_contrast
+        desc = Describer(windows[sl], conf, None if warps is None else warps[sl])
+        ref = torch.from_numpy(tracks.reference[sl] - begin)
+        movable = textured & textured[ref] & (ref != torch.arange(end - begin))
+        with torch.no_grad():
+            delta, ok = solve(desc, start, ref, movable, conf)
+        offsets[sl] = delta.double().numpy() * images.scale[tracks.image[sl]]
+        moved[sl] = ok.numpy()
+    out = {i: matches.keypoints[i].copy() for i in image_ids if i in matches.keypoints}
+    for k, i in enumerate(image_ids):
+        sel = (tracks.image == k) & moved
+        if sel.any():
+            out[i][tracks.keypoint[sel]] += offsets[sel]
+    disp = np.linalg.norm(offsets[moved], axis=1)
+    stats = {"descriptor": conf.descriptor, "tracks": tracks.num_tracks, "keypoints_in_tracks": int(len(uv)),
+             "keypoints_moved": int(moved.sum()),
+             "displacement_px_median": float(np.median(disp)) if len(disp) else 0.0,
+             "displacement_px_p95": float(np.percentile(disp, 95)) if len(disp) else 0.0,
+             "seconds": time.perf_counter() - t0}
+    logger.info("keypoint adjustment (%s): %d of %d keypoints in %d tracks moved, median %.3f px, 95th percentile"
+                " %.3f px (%.1f s)", conf.descriptor, stats["keypoints_moved"], len(uv), tracks.num_tracks,
+                stats["displacement_px_median"], stats["displacement_px_p95"], stats["seconds"])
+    return out, stats

@@ -1,0 +1,119 @@
+"""Keypoint adjustment on exact ground truth: the bundled scene's ray tracer says where every
+keypoint's 3D point is seen in the other images."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colporf.colmap_io import Matches, load_images, read_matches
+from colporf.config import KeypointConfig
+from colporf.keypoints import adjust_keypoints, build_tracks, read_shapes
+from colporf.workspace import build_workspace, registered_ids
+from conftest import BUNDLED
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
+make_scene = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("make_scene", make_scene)
+_spec.loader.exec_module(make_scene)
+
+JITTER = 1.5  # px: every moving keypoint is put this far from where its reference's point is seen
+
+
+def surface_points(rec: pycolmap.Reconstruction, image_id: int, uv: np.ndarray) -> np.ndarray:
+    """The scene points [N x 3] seen at pixels ``uv`` of an image (objects, else the background sphere)."""
+    image, cam = rec.images[image_id], rec.cameras[rec.images[image_id].camera_id]
+    pose = image.cam_from_world()
+    R, C = pose.rotation.matrix(), image.projection_center()
+    x = np.hstack([cam.cam_from_img(uv), np.ones((len(uv), 1))])
+    d = x @ R  # R^T x
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(C, d.shape).copy()
+    t, _, idx = make_scene.trace(o, d)
+    tb, _ = make_scene.hit_sphere(o, d, np.zeros(3), make_scene.BG_RADIUS, far=True)
+    return o + np.where(idx >= 0, t, tb)[:, None] * d
+
+
+def visible_projections(rec: pycolmap.Reconstruction, image_id: int, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of points ``X`` in an image, and whether each is seen there (not occluded, inside)."""
+    image, cam = rec.images[image_id], rec.cameras[rec.images[image_id].camera_id]
+    pose = image.cam_from_world()
+    uv = cam.img_from_cam(X @ pose.rotation.matrix().T + pose.translation)  # NaN behind the camera
+    inside = np.isfinite(uv).all(1) & (uv > 3).all(1) & (uv < [cam.width - 3, cam.height - 3]).all(1)
+    uv = np.where(inside[:, None], uv, 0.0)
+    back = surface_points(rec, image_id, uv)
+    seen = np.linalg.norm(back - X, axis=1) < 1e-3 * np.linalg.norm(X - image.projection_center(), axis=1)
+    return uv, seen & inside
+
+
+@pytest.fixture(scope="module")
+def bundled(tmp_path_factory: pytest.TempPathFactory):
+    """GT model, its images and its verified matches (the bundled database, workspace ids)."""
+    gt = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    ws = build_workspace(gt, BUNDLED / "images", BUNDLED / "database.db", tmp_path_factory.mktemp("ka") / "ws")
+    ids = registered_ids(ws.rec)
+    images = load_images(ws.rec, ids, ws.images, 1600, show_progress=False)
+    return gt, ids, images, read_matches(ws.database, ids), read_shapes(ws.database, ids)
+
+
+def jittered(gt: pycolmap.Reconstruction, ids: list[int], matches: Matches,
+             rng: np.random.Generator) -> tuple[Matches, dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """The matches with every non-reference keypoint of a track put ``JITTER`` px (random direction)
+    from the exact projection of its reference keypoint's scene point; the exact positions and
+    which keypoints are scored (seen without occlusion)."""
+    tracks, _ = build_tracks(matches, ids)
+    kps = {i: k.copy() for i, k in matches.keypoints.items()}
+    truth = {i: k.copy() for i, k in matches.keypoints.items()}
+    scored = {i: np.zeros(len(k), bool) for i, k in matches.keypoints.items()}
+    ref_uv = np.array([matches.keypoints[ids[tracks.image[r]]][tracks.keypoint[r]] for r in tracks.reference])
+    X = np.zeros((len(ref_uv), 3))
+    for k, i in enumerate(ids):
+        sel = tracks.image[tracks.reference] == k
+        if sel.any():
+            X[sel] = surface_points(gt, i, ref_uv[sel])
+    movable = tracks.reference != np.arange(len(tracks.image))
+    for k, i in enumerate(ids):
+        sel = np.flatnonzero((tracks.image == k) & movable)
+        if not len(sel):
+            continue
+        uv, seen = visible_projections(gt, i, X[sel])
+        angle = rng.uniform(0, 2 * np.pi, len(sel))
+        kp = tracks.keypoint[sel]
+        truth[i][kp] = uv
+        kps[i][kp] = uv + JITTER * np.stack([np.cos(angle), np.sin(angle)], 1)
+        scored[i][kp] = seen
+    return Matches(matches.pairs, matches.index, kps), truth, scored
+
+
+def errors(kps: dict[int, np.ndarray], truth: dict[int, np.ndarray], scored: dict[int, np.ndarray]) -> np.ndarray:
+    return np.concatenate([np.linalg.norm(kps[i][scored[i]] - truth[i][scored[i]], axis=1) for i in kps])
+
+
+def test_tracks_hold_each_image_once(bundled):
+    _, ids, _, matches, _ = bundled
+    tracks, edges = build_tracks(matches, ids)
+    key = tracks.track * len(ids) + tracks.image
+    assert len(np.unique(key)) == len(key)  # no image twice in a track
+    assert (tracks.track[edges[:, 0]] == tracks.track[edges[:, 1]]).all()
+    assert (tracks.track[tracks.reference] == tracks.track).all()
+    sizes = np.bincount(tracks.track)
+    print(f"{tracks.num_tracks} tracks, {len(key)} keypoints, sizes median {np.median(sizes):.0f} max {sizes.max()}")
+    assert sizes.min() >= 2
+
+
+@pytest.mark.parametrize("descriptor", ["ncc", "orientations"])
+def test_jittered_keypoints_come_back(bundled, descriptor: str):
+    gt, ids, images, matches, shapes = bundled
+    noisy, truth, scored = jittered(gt, ids, matches, np.random.default_rng(0))
+    before = errors(noisy.keypoints, truth, scored)
+    adjusted, stats = adjust_keypoints(noisy, shapes, images, ids, KeypointConfig(descriptor=descriptor), show_progress=False)
+    after = errors(adjusted, truth, scored)
+    print(f"{descriptor}: {len(after)} scored keypoints, error median {np.median(before):.3f} -> {np.median(after):.3f}"
+          f" px, 90th percentile {np.percentile(after, 90):.3f}; {stats}")
+    assert np.median(after) < JITTER / 3
