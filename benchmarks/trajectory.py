@@ -45,7 +45,7 @@ def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, dat
     ref, traj, orig_train = camera_poses(reference), [], cref.train
     ref_cams = {im.name: reference.cameras[im.camera_id] for im in reference.images.values()}
 
-    def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True) -> TrainResult:
+    def train_logged(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, **kwargs) -> TrainResult:
         snaps = []
 
         def snapshot(_m, _i, out) -> None:  # the trainer's no-grad pose() calls are its log points
@@ -55,7 +55,7 @@ def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, dat
 
         hook = model.pose.register_forward_hook(snapshot)
         try:
-            result = orig_train(model, conf, show_progress)
+            result = orig_train(model, conf, show_progress, **kwargs)  # checkpoint, stop
         finally:
             hook.remove()
         # history entry `it` holds the poses after it + 1 optimiser steps; the result's poses are

@@ -202,7 +202,7 @@ def observations(rec: pycolmap.Reconstruction) -> int:
 
 
 def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
-           share: bool = True) -> FeatureResult:
+           share: bool = True, start: pycolmap.Reconstruction | None = None) -> FeatureResult:
     """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
@@ -211,8 +211,10 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
     with better poses recovers more (30k, then 45k observations: 0.39 deg). ``share`` refines
     agreeing cameras as one physical camera; without it every COLMAP camera stands alone.
+    ``start`` (workspace names, the input's layout) replaces the input poses and cameras as the
+    starting point: a second pass on adjusted keypoints continues from the first pass's result.
     """
-    rec = ws.rec
+    rec = ws.rec if start is None else start
     groups = group_cameras(rec, registered_ids(rec), share)
     freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
     set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own

@@ -26,6 +26,8 @@ px), as uint8; no dense feature map of a whole image is kept.
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -175,6 +177,22 @@ def relative_warps(tracks: Tracks, shapes: list[np.ndarray], scale: np.ndarray) 
     M = u @ (np.clip(sv, 1 / MAX_WARP, MAX_WARP)[..., None] * vt)
     M[~(ok & ok[tracks.reference])] = np.eye(2)
     return M
+
+
+def write_adjusted(source: Path, dst: Path, keypoints: dict[int, np.ndarray]) -> None:
+    """``dst``: a copy of the workspace database ``source`` with the keypoint positions replaced
+    (their SIFT frames kept), written under a temporary name and renamed, so it exists only whole."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(source, tmp)
+    db = pycolmap.Database.open(str(tmp))
+    try:
+        for i, uv in keypoints.items():
+            kp = db.read_keypoints(i)
+            kp[:, :2] = uv
+            db.update_keypoints(i, np.ascontiguousarray(kp, dtype=np.float32))
+    finally:
+        db.close()
+    os.replace(tmp, dst)
 
 
 def _gray(images: ImageStore, k: int) -> np.ndarray:

@@ -25,10 +25,11 @@ import torch
 
 from . import ColporfError, logger
 from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
-from .colmap_io import find_database, load_images, model_format, read_matches, read_model
+from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .features import FeatureResult, adjust, densify
+from .keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .model import PoRFModel
 from .report import make_report, plot_report
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
@@ -62,28 +63,90 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
 
 
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
-                  show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                  show_progress: bool, images: ImageStore,
+                  image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment, gated on the user's matches: (result, the model the joint
     stage starts from, its evidence). A shared-camera result that is not kept is retried with
     every COLMAP camera on its own; if neither is kept, the joint stage starts from the input.
-    The denser database grows in ``folder`` (an interrupted run continues it)."""
+    Then keypoint adjustment (:func:`keypoint_stage`). The denser database grows in ``folder``
+    (an interrupted run continues it)."""
     f = conf.features
     dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
     feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
     if not f.bundle_adjust:
         return feat, feat.rec, ev_in
+    share = True
     ev = evidence(feat.rec, ws, log)
     kept = gate("feature_stage", ev, ev_in, stages)
     if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
         logger.info("feature stage again with every COLMAP camera on its own")
+        share = False
         feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress, share=False)
         ev = evidence(feat.rec, ws, log)
         kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
-    return (feat, feat.rec, ev) if kept else (feat, ws.rec, ev_in)
+    start, ev_start = (feat.rec, ev) if kept else (ws.rec, ev_in)
+    if not conf.keypoints.adjust:
+        return feat, start, ev_start
+    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, share, stages, folder, log, show_progress, images,
+                          image_ids)
+
+
+def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
+                   ev_start: Evidence, ev_in: Evidence, share: bool, stages: dict, folder: Path, log: Path,
+                   show_progress: bool, images: ImageStore,
+                   image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
+    ka, stats = adjusted_features(ws, conf, feat, start, share, folder, log, show_progress, images, image_ids)
+    ev = evidence(ka.rec, ws, log)
+    kept = keypoint_gate(ws, start, ka.rec, ev, ev_start, ev_in, stats, stages)
+    return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
+
+
+def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
+                      share: bool, folder: Path, log: Path, show_progress: bool, images: ImageStore,
+                      image_ids: list[int]) -> tuple[FeatureResult, dict]:
+    """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
+    bundle adjustment again on them, continuing from ``start``; KA's figures."""
+    adjusted_db, figures = folder / "database_ka.db", folder / "keypoints.json"
+    if adjusted_db.is_file() and figures.is_file():  # left by an interrupted run of the same settings
+        stats = json.loads(figures.read_text())
+        logger.info("keypoint adjustment: the saved result of the interrupted run")
+    else:
+        matches = read_matches(feat.database, image_ids)
+        adjusted, stats = adjust_keypoints(matches, read_shapes(feat.database, image_ids), images, image_ids,
+                                           conf.keypoints, show_progress)
+        atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
+        write_adjusted(feat.database, adjusted_db, adjusted)
+    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, share=share,
+                  start=start), stats
+
+
+def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
+                  ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
+    """Keep the adjusted keypoints' cameras unless the held-out pairs' matches agree significantly
+    better with ``start``, and only if the database's matches pass the feature stage's check against
+    the input. Moving keypoints lowers the reprojection error of the moved keypoints by
+    construction, so that error cannot decide. Without held-out pairs, the database check alone."""
+    d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
+    held = {"pairs": len(ws.heldout), "matches": len(d["with"]),
+            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    if len(d["with"]) < 2:
+        kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
+    else:
+        kept, decided_by = not significantly_lower(d["without"], d["with"]) and ev.not_worse_than(ev_in), "heldout"
+    stages["keypoint_adjustment"] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
+                                     "heldout": held}
+    (logger.info if kept else logger.warning)(
+        "keypoint adjustment %s: the held-out pairs' matches give %s px with it, %s px without; the database's"
+        " matches %.3f px, against %.3f px with the input cameras", "kept" if kept else "not kept",
+        *(f"{v:.4f}" if v is not None else "-" for v in (held["sampson_px"]["with"], held["sampson_px"]["without"])),
+        ev.mean_reprojection_error_px, ev_in.mean_reprojection_error_px)
+    return kept
 
 
 def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
-                            log: Path, show_progress: bool) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                            log: Path, show_progress: bool, images: ImageStore,
+                            image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
     (``feature/result.pkl`` is written last: its presence means the stage is complete)."""
     done = run.feature / "result.pkl"
@@ -95,21 +158,22 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
         except Exception as e:
             raise ColporfError(f"cannot read the saved feature stage in {run.feature} ({e}); rerun without"
                                " --resume") from None
-        feat = FeatureResult(rec, run.feature / "database_dense.db" if saved["dense"] else ws.database,
+        feat = FeatureResult(rec, run.feature / saved["database"] if saved["database"] else ws.database,
                              saved["groups"], saved["log"])
         stages.update(saved["stages"])
         logger.info("feature stage: the saved result of the interrupted run")
         return feat, feat.rec if saved["start_is_feature"] else ws.rec, saved["evidence"]
     run.joint.unlink(missing_ok=True)  # it belongs to a feature stage that is being redone
     run.feature.mkdir(exist_ok=True)
-    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress)
+    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress, images, image_ids)
     model = run.feature / "model"
     shutil.rmtree(model, ignore_errors=True)
     model.mkdir()
     feat.rec.write_binary(str(model))
-    saved = {"dense": conf.features.densify, "groups": feat.groups, "log": feat.log, "evidence": ev_start,
+    private = feat.database.parent == run.feature  # the denser or adjusted database, else the workspace's
+    saved = {"database": feat.database.name if private else None, "groups": feat.groups, "log": feat.log, "evidence": ev_start,
              "start_is_feature": start is feat.rec,
-             "stages": {k: v for k, v in stages.items() if k.startswith("feature_stage")}}
+             "stages": {k: v for k, v in stages.items() if k.startswith(("feature_stage", "keypoint"))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
     logger.debug("checkpoint: feature stage saved")
     return feat, start, ev_start
@@ -231,7 +295,8 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
                 ev_in.mean_reprojection_error_px, ev_in.observations)
 
     t = time.perf_counter()
-    feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress)
+    feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress, images,
+                                                    image_ids)
     timings["feature_stage"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -1,0 +1,137 @@
+#!/usr/bin/env python
+"""Keypoint adjustment (issue 17): the feature stage with and without it, per descriptor, on the
+scenes with ground truth (rotation error) and the real captures (held-out Sampson).
+
+    python benchmarks/keypoints.py                                   # bundled, plain, dtu, tank, mouse
+    python benchmarks/keypoints.py --scenes dtu --descriptors ncc,orientations --tracks dense,user
+    python benchmarks/keypoints.py --quick                           # the bundled scene, ncc (the suite runs it)
+
+Per scene it builds colporf's workspace (10 % of the verified pairs held out), runs the feature stage
+without keypoint adjustment (``tracks=dense``: denser SIFT + BA, the default; ``user``: the BA on the
+database's own tracks), then, per descriptor, keypoint adjustment and the BA again on the adjusted
+keypoints, from where the first pass ended (``colporf.refine.adjusted_features``). Both candidates are
+scored whatever the gate decides: mean rotation error against the ground truth where there is one, and
+the held-out pairs' mean Sampson distance (px, capped at 4) everywhere; the gate's decision is
+printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
+into --work), ``dtu`` (DTU scan65 protocol U, from benchmarks/dtu.py's cache: run ``dtu.py --rows none``
+once), ``tank`` and ``mouse`` (../shared/data/real, no ground truth). The joint stage is not run.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+import time
+from pathlib import Path
+
+import colporf  # noqa: F401  first: it loads the system zlib before pycolmap (see colporf/__init__.py)
+import click
+import pycolmap
+
+import colporf.refine as cref
+from colporf.colmap_io import load_images, read_model
+from colporf.config import confs
+from colporf.evaluate import evaluate
+from colporf.evidence import evidence, heldout_distances
+from colporf.workspace import build_workspace, to_user_names
+from curves import scene_paths
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+def paths(name: str, work: Path) -> tuple[Path, Path, Path, Path | None]:
+    if name in ("tank", "mouse"):
+        s = REAL / name
+        return s / "sparse" / "0", s / "images", s / "database.db", None
+    return scene_paths(name, work)
+
+
+def score(rec: pycolmap.Reconstruction, ws, gt: pycolmap.Reconstruction | None) -> float | None:
+    return evaluate(to_user_names(rec, ws.names), gt)["rotation_deg"]["mean"] if gt is not None else None
+
+
+def run_scene(name: str, tracks: str, descriptors: list[str], work: Path, show_progress: bool) -> list[dict]:
+    sparse, images_dir, database, gt_dir = paths(name, work)
+    gt = read_model(gt_dir) if gt_dir is not None else None
+    conf = confs["default"]()
+    conf.features.densify = tracks == "dense"
+    conf.keypoints.adjust = False
+    root = work / f"{name}_{tracks}"
+    shutil.rmtree(root / "ws", ignore_errors=True)
+    (root / "feature").mkdir(parents=True, exist_ok=True)  # the denser database stays: it does not depend on KA
+    log = root / "colmap.log"
+    rec = read_model(sparse)
+    ws = build_workspace(rec, images_dir, database, root / "ws", conf.holdout)
+    ids = sorted(ws.names, key=ws.names.get)
+    images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress)
+    ev_in = evidence(ws.rec, ws, log)
+    t0, stages = time.perf_counter(), {}
+    feat, start, ev_start = cref.feature_stage(ws, conf, ev_in, stages, root / "feature", log, show_progress, images,
+                                               ids)
+    feature_s = time.perf_counter() - t0
+    share = "feature_stage_cameras_apart" not in stages
+    base = heldout_distances({"input": ws.rec, "start": start}, ws.heldout)
+    rows = [{"scene": name, "tracks": tracks, "variant": "input", "rotation_deg": score(ws.rec, ws, gt),
+             "heldout_px": float(base["input"].mean())},
+            {"scene": name, "tracks": tracks, "variant": "no KA", "rotation_deg": score(start, ws, gt),
+             "heldout_px": float(base["start"].mean()), "seconds": feature_s,
+             "kept": {k: v["kept"] for k, v in stages.items()}}]
+    for descriptor in descriptors:
+        conf.keypoints.descriptor = descriptor
+        for leftover in ("database_ka.db", "keypoints.json"):
+            (root / "feature" / leftover).unlink(missing_ok=True)
+        t = time.perf_counter()
+        ka, stats = cref.adjusted_features(ws, conf, feat, start, share, root / "feature", log, show_progress, images,
+                                           ids)
+        seconds = time.perf_counter() - t
+        st: dict = {}
+        kept = cref.keypoint_gate(ws, start, ka.rec, evidence(ka.rec, ws, log), ev_start, ev_in, stats, st)
+        held = st["keypoint_adjustment"]["heldout"]["sampson_px"]
+        rows.append({"scene": name, "tracks": tracks, "variant": f"KA {descriptor}", "rotation_deg": score(ka.rec, ws, gt),
+                     "heldout_px": held["with"], "seconds": seconds, "ka_seconds": stats["seconds"],
+                     "kept": kept, "ka": stats})
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    for r in rows:
+        r["peak_rss_gib"] = peak
+    return rows
+
+
+def fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+@click.command()
+@click.option("--scenes", default="bundled,plain,dtu,tank,mouse", show_default=True)
+@click.option("--descriptors", default="ncc,orientations", show_default=True)
+@click.option("--tracks", "tracks_arg", default="dense", show_default=True,
+              help="dense (denser SIFT, the default feature stage) and/or user (the database's own tracks).")
+@click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-keypoints"), show_default=True)
+@click.option("--quick", is_flag=True, help="The bundled scene, ncc only.")
+@click.option("--json-out", type=click.Path(path_type=Path))
+def main(scenes: str, descriptors: str, tracks_arg: str, work: Path, quick: bool, json_out: Path | None) -> None:
+    from colporf.cli import setup_logging
+
+    setup_logging(quiet=True, verbose=False)
+    if quick:
+        scenes, descriptors, tracks_arg = "bundled", "ncc", "dense"
+    rows = []
+    for scene in scenes.split(","):
+        for tracks in tracks_arg.split(","):
+            rows += run_scene(scene, tracks, descriptors.split(","), work, show_progress=False)
+            r0 = rows[-1]
+            print(f"# {scene} ({tracks} tracks) done, peak RSS {r0['peak_rss_gib']:.2f} GiB", flush=True)
+    print(f"{'scene':8} {'tracks':6} {'variant':16} {'rot deg':>8} {'held-out px':>11} {'s':>7} {'KA s':>6}"
+          f" {'moved':>9} {'median px':>9} {'p95 px':>7}  kept")
+    for r in rows:
+        ka = r.get("ka", {})
+        print(f"{r['scene']:8} {r['tracks']:6} {r['variant']:16} {fmt(r['rotation_deg'], '8.4f')} "
+              f"{fmt(r['heldout_px'], '11.4f')} {fmt(r.get('seconds'), '7.1f')} {fmt(r.get('ka_seconds'), '6.1f')} "
+              f"{ka.get('keypoints_moved', '-'):>9} {fmt(ka.get('displacement_px_median'), '9.3f')} "
+              f"{fmt(ka.get('displacement_px_p95'), '7.3f')}  {r.get('kept', '')}")
+    if json_out:
+        json_out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
