@@ -66,6 +66,7 @@ class KeypointConfig:
     descriptor: Literal["ncc", "orientations"] = "ncc"  # intensity windows, or pooled gradient orientations
     patch: int = 7  # side of the intensity window (px of the stored images, <= render.max_image_size)
     max_offset: float = 4.0  # bound on a keypoint's move (stored px)
+    affine: bool = True  # also fit an affine correction of each window (the warp the SIFT frames miss)
     iters: int = 20  # Levenberg-Marquardt iterations
     cauchy: float = 0.5  # scale of the Cauchy loss on the descriptor distance (unit descriptors: 0..2)
     min_contrast: float = 0.01  # intensity std (0-1) below which a window is textureless and stays

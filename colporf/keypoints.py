@@ -49,6 +49,7 @@ ORIENTATIONS = 8  # gradient orientation bins of the ``orientations`` descriptor
 GRID_STEP = 2.0  # px between the 3x3 sampling points of the ``orientations`` descriptor
 POOL_SIGMA = 1.0  # px: Gaussian pooling of the orientation maps
 MAX_WARP = 1.5  # bound on the scale ratio between a keypoint's SIFT frame and its reference's
+MAX_AFFINE = 0.3  # bound on each entry of a window's affine correction
 
 
 @dataclass
@@ -204,7 +205,8 @@ def _gray(images: ImageStore, k: int) -> np.ndarray:
 def crop_radius(conf: KeypointConfig) -> int:
     """Half the side of the stored window: the bound, the descriptor's reach, the finite-difference
     step, the bicubic support and (orientations) the gradient and pooling support."""
-    reach = MAX_WARP * (conf.patch // 2 if conf.descriptor == "ncc" else GRID_STEP) + (
+    stretch = MAX_WARP * (1 + 2 * MAX_AFFINE if conf.affine else 1)
+    reach = stretch * (conf.patch // 2 if conf.descriptor == "ncc" else GRID_STEP) + (
         0 if conf.descriptor == "ncc" else 3 * POOL_SIGMA + 1)
     return int(np.ceil(conf.max_offset + reach + 0.5 + 2))
 
@@ -254,7 +256,9 @@ def _orientation_maps(windows: torch.Tensor) -> torch.Tensor:
 
 
 class Describer:
-    """Descriptors of sub-problem nodes at positions inside their windows (array coordinates)."""
+    """Descriptors of sub-problem nodes inside their windows. A node's window is its reference's
+    grid mapped by ``warp`` (SIFT frames) and, optionally, corrected by an affine ``A``: sample points
+    x + warp (I + A) g, in array coordinates of the window."""
 
     def __init__(self, windows: np.ndarray, conf: KeypointConfig, warps: np.ndarray | None = None):
         w = torch.from_numpy(windows).float()[:, None] / 255.0
@@ -266,24 +270,26 @@ class Describer:
         else:
             r = torch.tensor([-GRID_STEP, 0.0, GRID_STEP])
         gy, gx = torch.meshgrid(r, r, indexing="ij")
-        grid = torch.stack([gx.ravel(), gy.ravel()], -1)  # [G x 2], the reference's window
+        self.grid = torch.stack([gx.ravel(), gy.ravel()], -1)  # [G x 2], the reference's window
         eye = np.broadcast_to(np.eye(2), (len(windows), 2, 2))
-        M = torch.from_numpy(np.asarray(eye if warps is None else warps, np.float32))
-        self.grid = grid @ M.transpose(1, 2)  # [K x G x 2]: each node's window, warped onto the reference's
+        self.warp = torch.from_numpy(np.asarray(eye if warps is None else warps, np.float32))
 
-    def raw(self, xy: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
-        """[n x D] samples of the maps at ``xy`` [n x 2] of ``nodes`` (all when None)."""
-        maps, grid = (self.maps, self.grid) if nodes is None else (self.maps[nodes], self.grid[nodes])
-        pts = (xy[:, None, :] + grid) * (2.0 / (self.side - 1)) - 1.0
+    def raw(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        """[n x D] samples of the maps for parameters ``theta`` [n x 2] (x) or [n x 6] (x, A) of
+        ``nodes`` (all when None)."""
+        maps, warp = (self.maps, self.warp) if nodes is None else (self.maps[nodes], self.warp[nodes])
+        if theta.shape[1] > 2:
+            warp = warp @ (torch.eye(2) + theta[:, 2:].view(-1, 2, 2))
+        pts = theta[:, None, :2] + self.grid @ warp.transpose(1, 2)
+        pts = pts * (2.0 / (self.side - 1)) - 1.0
         return F.grid_sample(maps, pts[:, :, None, :], mode="bicubic", align_corners=True).flatten(1)
 
-    def __call__(self, xy: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
-        """[n x D] unit descriptors at ``xy`` [n x 2] of ``nodes`` (all when None)."""
-        d = self.raw(xy, nodes)
+    def __call__(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        """[n x D] unit descriptors (see :meth:`raw`)."""
+        d = self.raw(theta, nodes)
         if self.ncc:
             d = d - d.mean(1, keepdim=True)
         return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
-
 
 
 def contrast(windows: np.ndarray, xy: torch.Tensor, patch: int) -> torch.Tensor:
@@ -299,42 +305,43 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
           conf: KeypointConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Offsets [n x 2] (stored px) of the nodes of one sub-problem and which converged.
 
-    Each movable node minimises rho(|d(x + delta) - d_ref|^2) (Cauchy, scale ``conf.cauchy``) over
-    delta, |delta| <= ``max_offset``; batched Levenberg-Marquardt with a per-node damping."""
+    Each movable node minimises rho(|d(x + delta, A) - d_ref|^2) (Cauchy, scale ``conf.cauchy``) over
+    its offset delta, |delta| <= ``max_offset``, and (``conf.affine``) an affine correction A of its
+    window, the rest of the warp between the views that the SIFT frames miss; batched Levenberg-
+    Marquardt with a per-node damping and central finite-difference Jacobians."""
     c2, h = conf.cauchy ** 2, 0.25
-    target = desc(start[reference], reference)  # the reference's descriptor, for every node
-    delta = torch.zeros_like(start)
-    lam = torch.full((len(start),), 1e-2)
-    ex, ey = torch.tensor([h, 0.0]), torch.tensor([0.0, h])
+    n, p = len(start), 6 if conf.affine else 2
+    theta0 = torch.cat([start, torch.zeros(n, p - 2)], 1)
+    target = desc(theta0[reference][:, :2], reference)  # the reference's own window, for every node
+    theta = theta0.clone()
+    lam = torch.full((n,), 1e-2)
+    steps = torch.eye(p) * torch.tensor([h, h, 0.05, 0.05, 0.05, 0.05][:p])
 
-    def cost_at(d: torch.Tensor) -> torch.Tensor:
-        r = desc(start + d) - target
+    def cost_at(t: torch.Tensor) -> torch.Tensor:
+        r = desc(t) - target
         return _cauchy((r * r).sum(1), c2)
 
-    cost = cost_at(delta)
+    cost = cost_at(theta)
     for _ in range(conf.iters):
-        x = start + delta
-        d0 = desc(x)
-        jx = (desc(x + ex) - desc(x - ex)) / (2 * h)
-        jy = (desc(x + ey) - desc(x - ey)) / (2 * h)
-        r = d0 - target
+        r = desc(theta) - target
+        J = torch.stack([(desc(theta + e) - desc(theta - e)) / (2 * e.sum()) for e in steps], -1)  # [n x D x p]
         w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
-        H = torch.stack([torch.stack([(jx * jx).sum(1), (jx * jy).sum(1)], -1),
-                         torch.stack([(jx * jy).sum(1), (jy * jy).sum(1)], -1)], -2) * w[:, None, None]
-        g = torch.stack([(jx * r).sum(1), (jy * r).sum(1)], -1) * w[:, None]
+        H = (J.transpose(1, 2) @ J) * w[:, None, None]
+        g = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]
         # isotropic damping: along an edge (one flat direction of H) the step stays small
-        damp = (lam * (H[:, 0, 0] + H[:, 1, 1]).clamp_min(1e-12) / 2)[:, None, None] * torch.eye(2)
-        step = -torch.linalg.solve(H + damp, g[..., None])[..., 0]
-        trial = delta + step
-        norm = trial.norm(dim=1, keepdim=True)
-        trial = trial * (conf.max_offset / norm).clamp(max=1.0)
+        damp = (lam * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
+        trial = theta - torch.linalg.solve(H + damp, g[..., None])[..., 0]
+        delta = trial[:, :2] - start
+        trial[:, :2] = start + delta * (conf.max_offset / delta.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
+        trial[:, 2:] = trial[:, 2:].clamp(-MAX_AFFINE, MAX_AFFINE)
         trial_cost = cost_at(trial)
         better = (trial_cost < cost) & movable
-        delta = torch.where(better[:, None], trial, delta)
+        theta = torch.where(better[:, None], trial, theta)
         cost = torch.where(better, trial_cost, cost)
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-6, 1e6)
         if not movable[lam < 1e5].any():
             break
+    delta = theta[:, :2] - start
     converged = movable & (delta.norm(dim=1) < conf.max_offset - 1e-3) & (cost < c2)
     return torch.where(converged[:, None], delta, torch.zeros_like(delta)), converged
 
