@@ -274,22 +274,51 @@ class Describer:
         eye = np.broadcast_to(np.eye(2), (len(windows), 2, 2))
         self.warp = torch.from_numpy(np.asarray(eye if warps is None else warps, np.float32))
 
+    def _points(self, theta: torch.Tensor, warp: torch.Tensor) -> torch.Tensor:
+        if theta.shape[1] > 2:
+            warp = warp @ (torch.eye(2) + theta[:, 2:].view(-1, 2, 2))
+        return theta[:, None, :2] + self.grid @ warp.transpose(1, 2)  # [n x G x 2]
+
+    def _sample(self, maps: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+        """[n x C x G] bicubic samples of ``maps`` at ``pts`` (window array coordinates)."""
+        g = pts * (2.0 / (self.side - 1)) - 1.0
+        return F.grid_sample(maps, g[:, :, None, :], mode="bicubic", align_corners=True)[..., 0]
+
     def raw(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
         """[n x D] samples of the maps for parameters ``theta`` [n x 2] (x) or [n x 6] (x, A) of
         ``nodes`` (all when None)."""
         maps, warp = (self.maps, self.warp) if nodes is None else (self.maps[nodes], self.warp[nodes])
-        if theta.shape[1] > 2:
-            warp = warp @ (torch.eye(2) + theta[:, 2:].view(-1, 2, 2))
-        pts = theta[:, None, :2] + self.grid @ warp.transpose(1, 2)
-        pts = pts * (2.0 / (self.side - 1)) - 1.0
-        return F.grid_sample(maps, pts[:, :, None, :], mode="bicubic", align_corners=True).flatten(1)
+        return self._sample(maps, self._points(theta, warp)).flatten(1)
+
+    def _normalise(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = v - v.mean(1, keepdim=True) if self.ncc else v
+        norm = c.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return c / norm, norm
 
     def __call__(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
         """[n x D] unit descriptors (see :meth:`raw`)."""
-        d = self.raw(theta, nodes)
+        return self._normalise(self.raw(theta, nodes))[0]
+
+    def with_jacobian(self, theta: torch.Tensor, h: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
+        """Descriptors [n x D] of all nodes and their Jacobian [n x D x p] in ``theta``: the maps'
+        spatial gradient at every sample point (central differences, ``h`` px) through the window's
+        geometry (d point / d A_ij = warp[:, i] g_j) and the normalisation."""
+        pts = self._points(theta, self.warp)
+        v = self._sample(self.maps, pts)
+        ex, ey = torch.tensor([h, 0.0]), torch.tensor([0.0, h])
+        gx = (self._sample(self.maps, pts + ex) - self._sample(self.maps, pts - ex)) / (2 * h)
+        gy = (self._sample(self.maps, pts + ey) - self._sample(self.maps, pts - ey)) / (2 * h)
+        cols = [gx, gy]
+        if theta.shape[1] > 2:
+            for i in range(2):
+                along = gx * self.warp[:, None, None, 0, i] + gy * self.warp[:, None, None, 1, i]  # grad . warp[:, i]
+                cols += [along * self.grid[None, None, :, j] for j in range(2)]
+        Jv = torch.stack(cols, -1).flatten(1, 2)  # [n x D x p], A flattened row-major like theta[:, 2:]
+        d, norm = self._normalise(v.flatten(1))
         if self.ncc:
-            d = d - d.mean(1, keepdim=True)
-        return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            Jv = Jv - Jv.mean(1, keepdim=True)
+        J = (Jv - d[..., None] * (d[:, None, :] @ Jv)) / norm[..., None]
+        return d, J
 
 
 def contrast(windows: np.ndarray, xy: torch.Tensor, patch: int) -> torch.Tensor:
@@ -308,14 +337,13 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     Each movable node minimises rho(|d(x + delta, A) - d_ref|^2) (Cauchy, scale ``conf.cauchy``) over
     its offset delta, |delta| <= ``max_offset``, and (``conf.affine``) an affine correction A of its
     window, the rest of the warp between the views that the SIFT frames miss; batched Levenberg-
-    Marquardt with a per-node damping and central finite-difference Jacobians."""
+    Marquardt with a per-node damping."""
     c2, h = conf.cauchy ** 2, 0.25
     n, p = len(start), 6 if conf.affine else 2
     theta0 = torch.cat([start, torch.zeros(n, p - 2)], 1)
     target = desc(theta0[reference][:, :2], reference)  # the reference's own window, for every node
     theta = theta0.clone()
     lam = torch.full((n,), 1e-2)
-    steps = torch.eye(p) * torch.tensor([h, h, 0.05, 0.05, 0.05, 0.05][:p])
 
     def cost_at(t: torch.Tensor) -> torch.Tensor:
         r = desc(t) - target
@@ -323,8 +351,8 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
 
     cost = cost_at(theta)
     for _ in range(conf.iters):
-        r = desc(theta) - target
-        J = torch.stack([(desc(theta + e) - desc(theta - e)) / (2 * e.sum()) for e in steps], -1)  # [n x D x p]
+        d, J = desc.with_jacobian(theta, h)
+        r = d - target
         w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
         H = (J.transpose(1, 2) @ J) * w[:, None, None]
         g = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]

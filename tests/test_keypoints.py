@@ -4,6 +4,8 @@ keypoint's 3D point is seen in the other images."""
 from __future__ import annotations
 
 import importlib.util
+import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -11,7 +13,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colporf.colmap_io import Matches, load_images, read_matches
+from colporf.colmap_io import ImageStore, Matches, load_images, read_matches
 from colporf.config import KeypointConfig
 from colporf.keypoints import adjust_keypoints, build_tracks, read_shapes
 from colporf.workspace import build_workspace, registered_ids
@@ -117,3 +119,29 @@ def test_jittered_keypoints_come_back(bundled, descriptor: str):
     print(f"{descriptor}: {len(after)} scored keypoints, error median {np.median(before):.3f} -> {np.median(after):.3f}"
           f" px, 90th percentile {np.percentile(after, 90):.3f}; {stats}")
     assert np.median(after) < JITTER / 3
+
+
+def test_plain_images_move_nothing(bundled):
+    """Images with no texture left (the bundled ones at 2 % contrast, blurred): no keypoint moves,
+    so nothing gets worse."""
+    gt, ids, images, matches, shapes = bundled
+    pixels = images.pixels.astype(np.float64)
+    plain = ImageStore(np.round(128 + 0.02 * (pixels - pixels.mean())).astype(np.uint8), images.offsets,
+                       images.sizes, images.scale)
+    noisy, truth, scored = jittered(gt, ids, matches, np.random.default_rng(1))
+    adjusted, stats = adjust_keypoints(noisy, shapes, plain, ids, KeypointConfig(), show_progress=False)
+    print(stats)
+    assert stats["keypoints_moved"] == 0
+    assert all(np.array_equal(adjusted[i], noisy.keypoints[i]) for i in ids)
+
+
+def test_benchmark_quick_mode_and_ka_helps_the_bundled_scene(tmp_path: Path):
+    """benchmarks/keypoints.py --quick runs (so it cannot rot), and on the bundled scene's exact
+    ground truth the feature stage with keypoint adjustment ends with a lower rotation error."""
+    out = tmp_path / "rows.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "keypoints.py"), "--quick", "--work", str(tmp_path),
+                    "--json-out", str(out)], check=True, cwd=ROOT / "benchmarks")
+    rows = {r["variant"]: r for r in json.loads(out.read_text())}
+    print({k: r["rotation_deg"] for k, r in rows.items()})
+    assert rows["KA ncc"]["rotation_deg"] < 0.7 * rows["no KA"]["rotation_deg"] < rows["input"]["rotation_deg"]
+    assert rows["KA ncc"]["ka"]["keypoints_moved"] > 0.5 * rows["KA ncc"]["ka"]["keypoints_in_tracks"]
