@@ -70,7 +70,7 @@ class KeypointConfig:
     iters: int = 20  # Levenberg-Marquardt iterations
     cauchy: float = 0.5  # scale of the Cauchy loss on the descriptor distance (unit descriptors: 0..2)
     min_contrast: float = 0.01  # intensity std (0-1) below which a window is textureless and stays
-    chunk: int = 50000  # keypoints per sub-problem (whole tracks; memory ~ 30 kB per keypoint)
+    chunk: int = 20000  # keypoints per sub-problem (whole tracks; ncc: ~10 kB each, orientations: 1/32 as many)
 
 
 @dataclass

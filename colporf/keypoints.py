@@ -237,6 +237,17 @@ def extract_windows(images: ImageStore, tracks: Tracks, uv: np.ndarray, radius: 
     return windows, origin
 
 
+def _gaussian(maps: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of [n x C x W x W] maps (edges replicated)."""
+    r = int(np.ceil(3 * sigma))
+    x = torch.arange(-r, r + 1, dtype=maps.dtype)
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    g = g / g.sum()
+    c = maps.shape[1]
+    maps = F.conv2d(F.pad(maps, (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return F.conv2d(F.pad(maps, (0, 0, r, r), mode="replicate"), g.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+
+
 def _orientation_maps(windows: torch.Tensor) -> torch.Tensor:
     """[K x 8 x W x W]: gradient magnitude soft-binned by orientation, Gaussian-pooled."""
     sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
@@ -245,14 +256,7 @@ def _orientation_maps(windows: torch.Tensor) -> torch.Tensor:
     mag, ang = g.norm(dim=1, keepdim=True), torch.atan2(g[:, 1:2], g[:, 0:1])
     bins = torch.arange(ORIENTATIONS, dtype=windows.dtype) * (2 * np.pi / ORIENTATIONS)
     diff = torch.remainder(ang - bins[None, :, None, None] + np.pi, 2 * np.pi) - np.pi
-    maps = mag * (1 - diff.abs() * (ORIENTATIONS / (2 * np.pi))).clamp_min(0)
-    r = int(np.ceil(3 * POOL_SIGMA))
-    x = torch.arange(-r, r + 1, dtype=windows.dtype)
-    gauss = torch.exp(-0.5 * (x / POOL_SIGMA) ** 2)
-    gauss = gauss / gauss.sum()
-    c = ORIENTATIONS
-    maps = F.conv2d(F.pad(maps, (r, r, 0, 0), mode="replicate"), gauss.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
-    return F.conv2d(F.pad(maps, (0, 0, r, r), mode="replicate"), gauss.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+    return _gaussian(mag * (1 - diff.abs() * (ORIENTATIONS / (2 * np.pi))).clamp_min(0), POOL_SIGMA)
 
 
 class Describer:
@@ -395,10 +399,11 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
     moved = np.zeros(len(uv), bool)
     bounds = np.flatnonzero(np.diff(tracks.track)) + 1  # sub-problems are whole tracks
     starts = np.concatenate([[0], bounds])
+    per_chunk = conf.chunk if conf.descriptor == "ncc" else max(1, conf.chunk // (4 * ORIENTATIONS))  # 8 larger maps
     chunks = []
     begin = 0
     for s in starts.tolist() + [len(uv)]:
-        if s - begin >= conf.chunk or s == len(uv):
+        if s - begin >= per_chunk or s == len(uv):
             if s > begin:
                 chunks.append((begin, s))
             begin = s

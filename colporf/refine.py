@@ -123,17 +123,21 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
 
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
-    """Keep the adjusted keypoints' cameras unless the held-out pairs' matches agree significantly
-    better with ``start``, and only if the database's matches pass the feature stage's check against
-    the input. Moving keypoints lowers the reprojection error of the moved keypoints by
-    construction, so that error cannot decide. Without held-out pairs, the database check alone."""
+    """Keep the adjusted keypoints' cameras only if the held-out pairs' matches agree better with
+    them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate) and
+    the database's matches pass the feature stage's check against the input. Moving keypoints lowers
+    the reprojection error of the moved keypoints by construction, so that error cannot decide.
+    The sign of the held-out difference agreed with the sign of the rotation error's change in 15 of
+    18 benchmark runs with ground truth (descriptors and settings varied on DTU scan65, the plain
+    and the bundled scene); of the other 3, two were gains it would refuse and one a 0.004 deg loss
+    it would keep. Without held-out pairs, the database check alone."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = {"pairs": len(ws.heldout), "matches": len(d["with"]),
             "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
     if len(d["with"]) < 2:
         kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
     else:
-        kept, decided_by = not significantly_lower(d["without"], d["with"]) and ev.not_worse_than(ev_in), "heldout"
+        kept, decided_by = bool(d["with"].mean() < d["without"].mean()) and ev.not_worse_than(ev_in), "heldout"
     stages["keypoint_adjustment"] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
                                      "heldout": held}
     (logger.info if kept else logger.warning)(

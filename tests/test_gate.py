@@ -11,7 +11,8 @@ import pycolmap
 
 from colporf.colmap_io import read_matches, read_model
 from colporf.evaluate import perturb
-from colporf.evidence import heldout_distances, significantly_lower
+from colporf.evidence import evidence, heldout_distances, significantly_lower
+from colporf.refine import keypoint_gate
 from colporf.workspace import build_workspace, split_heldout
 
 from conftest import BUNDLED
@@ -48,3 +49,23 @@ def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
     assert not significantly_lower(dist["1.0"], dist["sfm"])
     noise = np.random.default_rng(0).normal(0.0, 0.05, len(dist["sfm"]))
     assert not significantly_lower(dist["sfm"] + noise, dist["sfm"])  # a tie is not a gain
+
+
+def test_keypoint_gate_keeps_only_what_the_heldout_pairs_prefer(tmp_path: Path):
+    """Keypoint adjustment's cameras are kept when the held-out pairs agree better with them (the
+    SfM poses against a 0.2 deg perturbation of them) and refused otherwise, with the figures."""
+    rec = read_model(BUNDLED / "sparse" / "0")
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
+    worse = perturb(pycolmap.Reconstruction(ws.rec), 0.2, 0.0, 0)
+    ev = evidence(ws.rec, ws, tmp_path / "log")
+    stats = {"keypoints_moved": 1}
+    for start, adjusted, expected in ((worse, ws.rec, True), (ws.rec, worse, False)):
+        stages: dict = {}
+        assert keypoint_gate(ws, start, adjusted, ev, ev, ev, stats, stages) is expected
+        ka = stages["keypoint_adjustment"]
+        assert ka["kept"] is expected and ka["decided_by"] == "heldout" and ka["keypoints_moved"] == 1
+        held = ka["heldout"]["sampson_px"]
+        assert (held["with"] < held["without"]) is expected
+    stages = {}  # the database's matches worse than with the input cameras: refused whatever the held-out pairs say
+    ev_worse = evidence(worse, ws, tmp_path / "log")
+    assert not keypoint_gate(ws, worse, ws.rec, ev_worse, ev, ev, stats, stages)
