@@ -88,8 +88,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], work: Path, show_p
         st: dict = {}
         kept = cref.keypoint_gate(ws, start, ka.rec, evidence(ka.rec, ws, log), ev_start, ev_in, stats, st)
         held = st["keypoint_adjustment"]["heldout"]["sampson_px"]
-        rows.append({"scene": name, "tracks": tracks, "variant": f"KA {descriptor}", "rotation_deg": score(ka.rec, ws, gt),
-                     "heldout_px": held["with"], "seconds": seconds, "ka_seconds": stats["seconds"],
+        rows.append({"scene": name, "tracks": tracks, "variant": f"KA {descriptor}",
+                     "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds, "ka_seconds": stats["seconds"],
                      "kept": kept, "ka": stats})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     for r in rows:

@@ -9,19 +9,21 @@ budget on torch:
   pairs first) where one image would appear twice;
 - each track's best-connected keypoint is its **reference** and stays fixed (the gauge: a track
   that slides as a whole agrees with itself just as well); every other keypoint moves, at most
-  ``max_offset`` px, to where its descriptor matches the reference's. With the reference fixed,
-  each keypoint is its own 2-parameter problem, so all keypoints of a sub-problem are solved at
-  once by a batched Levenberg-Marquardt on a Cauchy loss (finite-difference Jacobians, bicubic
-  sampling so the cost is smooth below a pixel);
+  ``max_offset`` px, to where its window matches the reference's. The window is sampled in the
+  reference's frame, mapped by the two SIFT frames (rotation and scale between the views) and an
+  affine correction fitted with the offset (the rest of the warp; exact ground truth: 0.12 ->
+  0.055 px). With the reference fixed, each keypoint is its own 6-parameter problem, so all
+  keypoints of a sub-problem are solved at once by a batched Levenberg-Marquardt on a Cauchy loss,
+  with analytic Jacobians and bicubic sampling (a smooth cost below a pixel);
 - descriptors are weight-free: ``ncc``, a ``patch`` x ``patch`` window of intensities normalised
-  to zero mean and unit norm (so gain and offset between photos do not matter), or
-  ``orientations``, soft-binned gradient orientations pooled on a 3x3 grid (a dense-SIFT-like
-  descriptor, less sensitive to the small warps between views);
-- a keypoint whose window has no texture (intensity spread below ``min_contrast``), which does not
-  converge, or that ends on the bound is left where it was: nothing moves without evidence.
+  to zero mean and unit norm (gain and offset between photos do not matter), or ``orientations``,
+  soft-binned gradient orientations pooled on a 3x3 grid (dense-SIFT-like; measured worse and
+  slower on every benchmark scene, see the README);
+- a keypoint whose window has no texture (intensity spread below ``min_contrast``), that does not
+  converge, or that ends on the bound stays where it was: nothing moves without evidence.
 
-Memory: only a window around each tracked keypoint of the images colporf already keeps (<= 1600
-px), as uint8; no dense feature map of a whole image is kept.
+Memory: a uint8 window (29 x 29 px by default) around each tracked keypoint of the images colporf
+already holds (<= 1600 px); no dense feature map of a whole image is kept.
 """
 
 from __future__ import annotations
@@ -364,7 +366,8 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
         damp = (lam * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
         trial = theta - torch.linalg.solve(H + damp, g[..., None])[..., 0]
         delta = trial[:, :2] - start
-        trial[:, :2] = start + delta * (conf.max_offset / delta.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
+        shrink = (conf.max_offset / delta.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
+        trial[:, :2] = start + delta * shrink
         trial[:, 2:] = trial[:, 2:].clamp(-MAX_AFFINE, MAX_AFFINE)
         trial_cost = cost_at(trial)
         better = (trial_cost < cost) & movable
@@ -397,16 +400,14 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
         tracks, [shapes.get(i, np.zeros((len(matches.keypoints.get(i, ())), 2, 2))) for i in image_ids], images.scale)
     offsets = np.zeros_like(uv)
     moved = np.zeros(len(uv), bool)
-    bounds = np.flatnonzero(np.diff(tracks.track)) + 1  # sub-problems are whole tracks
-    starts = np.concatenate([[0], bounds])
-    per_chunk = conf.chunk if conf.descriptor == "ncc" else max(1, conf.chunk // (4 * ORIENTATIONS))  # 8 larger maps
-    chunks = []
-    begin = 0
-    for s in starts.tolist() + [len(uv)]:
-        if s - begin >= per_chunk or s == len(uv):
-            if s > begin:
-                chunks.append((begin, s))
-            begin = s
+    # sub-problems are whole tracks; orientations hold 8 maps of a larger window per keypoint
+    per_chunk = conf.chunk if conf.descriptor == "ncc" else max(1, conf.chunk // (4 * ORIENTATIONS))
+    chunks, begin = [], 0
+    lasts = np.flatnonzero(np.diff(tracks.track)).tolist() + ([len(uv) - 1] if len(uv) else [])  # of each track
+    for last in lasts:
+        if last + 1 - begin >= per_chunk or last + 1 == len(uv):
+            chunks.append((begin, last + 1))
+            begin = last + 1
     for begin, end in tqdm(chunks, desc="keypoint adjustment", unit="chunk", disable=not show_progress,
                            dynamic_ncols=True):
         sl = slice(begin, end)

@@ -127,10 +127,11 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate) and
     the database's matches pass the feature stage's check against the input. Moving keypoints lowers
     the reprojection error of the moved keypoints by construction, so that error cannot decide.
-    The sign of the held-out difference agreed with the sign of the rotation error's change in 15 of
-    18 benchmark runs with ground truth (descriptors and settings varied on DTU scan65, the plain
-    and the bundled scene); of the other 3, two were gains it would refuse and one a 0.004 deg loss
-    it would keep. Without held-out pairs, the database check alone."""
+    The sign of the held-out difference agreed with the sign of the rotation error's change in 23 of
+    29 benchmark runs with ground truth (descriptors and settings varied on DTU scan65, the plain
+    and the bundled scene); of the others, two were gains it would refuse and four losses it would
+    keep, the largest (+0.06 deg, without the affine window correction) at 0.0004 px of held-out
+    difference. Without held-out pairs, the database check alone."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = {"pairs": len(ws.heldout), "matches": len(d["with"]),
             "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}

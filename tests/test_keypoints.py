@@ -114,7 +114,8 @@ def test_jittered_keypoints_come_back(bundled, descriptor: str):
     gt, ids, images, matches, shapes = bundled
     noisy, truth, scored = jittered(gt, ids, matches, np.random.default_rng(0))
     before = errors(noisy.keypoints, truth, scored)
-    adjusted, stats = adjust_keypoints(noisy, shapes, images, ids, KeypointConfig(descriptor=descriptor), show_progress=False)
+    conf = KeypointConfig(descriptor=descriptor)
+    adjusted, stats = adjust_keypoints(noisy, shapes, images, ids, conf, show_progress=False)
     after = errors(adjusted, truth, scored)
     print(f"{descriptor}: {len(after)} scored keypoints, error median {np.median(before):.3f} -> {np.median(after):.3f}"
           f" px, 90th percentile {np.percentile(after, 90):.3f}; {stats}")
