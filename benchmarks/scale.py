@@ -167,7 +167,9 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
 @click.option("--layouts", default="single,per-image", show_default=True)
 @click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Keep the captures here.")
-def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path | None) -> None:
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
+def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path | None,
+         overrides: tuple[str, ...]) -> None:
     colporf_bin = str(Path(sys.executable).with_name("colporf"))
     tmp = Path(tempfile.mkdtemp(prefix="colporf-scale-", dir=work))
     renders: dict = {}
@@ -180,6 +182,7 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path 
                     root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders)
                     out = root / "out"
                     args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "60"]
+                    args += [a for item in overrides for a in ("--set", item)]
                     code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
                                                   "-o", str(out), "-q", *args])
                     row = {"size": size, "images": n, "layout": layout, "exit": code, "wall_s": wall, "peak_rss_gib": rss,

@@ -277,8 +277,11 @@ class RunDir:
         if keep_checkpoints:
             if (self.feature / "result.pkl").is_file():
                 kept.append("the feature stage")
-            elif (self.feature / "database_dense.db").is_file():
-                kept.append("the denser features matched so far")
+            else:
+                if (self.feature / "database_dense.db").is_file():
+                    kept.append("the denser features matched so far")
+                if (self.feature / "database_ka.db").is_file():
+                    kept.append("the adjusted keypoints")
             if self.joint.is_file():
                 kept.append("the joint optimisation's last checkpoint")
         for p in self.root.iterdir():

@@ -174,6 +174,37 @@ def test_resume_in_the_denser_matching_continues_it(tmp_path: Path, monkeypatch:
     assert '"resumed": true' in report
 
 
+def test_stop_after_keypoint_adjustment_resumes_with_its_keypoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                   caplog: pytest.LogCaptureFixture):
+    """A stop in the bundle adjustment on the adjusted keypoints keeps them; --resume reuses them
+    and gives the poses of an uninterrupted run."""
+    import colporf.refine as cref
+
+    project = copy_project(tmp_path / "project")
+    args = (project / "sparse" / "0", project / "images")
+    conf = fast_conf(10)
+    real = cref.adjust
+
+    def stop_on_adjusted(ws, database, *a, **kw):
+        if database.name == "database_ka.db":
+            raise Interrupted(signal.SIGTERM)
+        return real(ws, database, *a, **kw)
+
+    out = tmp_path / "out"
+    with monkeypatch.context() as m:
+        m.setattr(cref, "adjust", stop_on_adjusted)
+        with pytest.raises(Interrupted) as stopped:
+            refine_main(conf, *args, out, show_progress=False)
+    assert "the adjusted keypoints" in stopped.value.kept
+    caplog.set_level("INFO", logger="colporf")
+    resumed = refine_main(conf, *args, out, show_progress=False, resume=True)
+    assert "keypoint adjustment: the saved result of the interrupted run" in caplog.text
+    assert_valid_output(out)
+    whole = refine_main(conf, *args, tmp_path / "whole", show_progress=False)
+    assert poses(resumed).keys() == poses(whole).keys()
+    assert max(np.abs(poses(resumed)[k] - poses(whole)[k]).max() for k in poses(whole)) < 1e-5
+
+
 def test_resume_refuses_other_settings_and_keeps_the_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
