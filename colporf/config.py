@@ -62,7 +62,7 @@ class FeatureConfig:
 
 @dataclass
 class KeypointConfig:
-    adjust: bool = True  # keypoint adjustment of the denser tracks before the BA, kept if the held-out pairs agree
+    adjust: bool = True  # adjust the feature stage's keypoints and redo its BA; kept if the held-out pairs prefer it
     descriptor: Literal["ncc", "orientations"] = "ncc"  # intensity windows, or pooled gradient orientations
     patch: int = 7  # side of the intensity window (px of the stored images, <= render.max_image_size)
     max_offset: float = 4.0  # bound on a keypoint's move (stored px)

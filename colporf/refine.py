@@ -1,7 +1,8 @@
 """colporf refine: a COLMAP project in, a refined COLMAP model (and report.json) out.
 
 Stages: check everything (model, database, images) and build the private workspace; feature
-stage (denser SIFT + bundle adjustment); joint PoRF optimisation; re-triangulation. After each
+stage (denser SIFT + bundle adjustment, then keypoint adjustment and the bundle adjustment again);
+joint PoRF optimisation; re-triangulation. After each
 stage the user's own verified matches are triangulated with its cameras (:mod:`colporf.evidence`);
 a stage that makes their reprojection error higher or loses observations is not kept.
 
@@ -176,8 +177,8 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
     model.mkdir()
     feat.rec.write_binary(str(model))
     private = feat.database.parent == run.feature  # the denser or adjusted database, else the workspace's
-    saved = {"database": feat.database.name if private else None, "groups": feat.groups, "log": feat.log, "evidence": ev_start,
-             "start_is_feature": start is feat.rec,
+    saved = {"database": feat.database.name if private else None, "groups": feat.groups, "log": feat.log,
+             "evidence": ev_start, "start_is_feature": start is feat.rec,
              "stages": {k: v for k, v in stages.items() if k.startswith(("feature_stage", "keypoint"))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
     logger.debug("checkpoint: feature stage saved")
