@@ -14,7 +14,9 @@ scored whatever the gate decides: mean rotation error against the ground truth w
 the held-out pairs' mean Sampson distance (px, capped at 4) everywhere; the gate's decision is
 printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
 into --work), ``dtu`` (DTU scan65 protocol U, from benchmarks/dtu.py's cache: run ``dtu.py --rows none``
-once), ``tank`` and ``mouse`` (../shared/data/real, no ground truth). The joint stage is not run.
+once), ``dtu_gtK`` (the same SfM poses with the calibration's PINHOLE intrinsics; with ``--intrinsics
+none`` they stay fixed), ``tank`` and ``mouse`` (../shared/data/real, no ground truth). The joint stage
+is not run.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from colporf.config import confs
 from colporf.evaluate import evaluate
 from colporf.evidence import evidence, heldout_distances
 from colporf.workspace import build_workspace, to_user_names
-from curves import scene_paths
+from curves import DTU_WORK, scene_paths
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
@@ -44,6 +46,9 @@ def paths(name: str, work: Path) -> tuple[Path, Path, Path, Path | None]:
     if name in ("tank", "mouse"):
         s = REAL / name
         return s / "sparse" / "0", s / "images", s / "database.db", None
+    if name == "dtu_gtK":  # the SfM poses with the calibration's PINHOLE intrinsics (dtu.py's sfm_gtK start)
+        _, images, _, gt = scene_paths("dtu", work)
+        return DTU_WORK / "starts" / "sfm_gtK", images, DTU_WORK / "database_gtK.db", gt
     return scene_paths(name, work)
 
 
@@ -51,13 +56,15 @@ def score(rec: pycolmap.Reconstruction, ws, gt: pycolmap.Reconstruction | None) 
     return evaluate(to_user_names(rec, ws.names), gt)["rotation_deg"]["mean"] if gt is not None else None
 
 
-def run_scene(name: str, tracks: str, descriptors: list[str], work: Path, show_progress: bool) -> list[dict]:
+def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, work: Path,
+              show_progress: bool) -> list[dict]:
     sparse, images_dir, database, gt_dir = paths(name, work)
     gt = read_model(gt_dir) if gt_dir is not None else None
     conf = confs["default"]()
+    conf.intrinsics.mode = intrinsics
     conf.features.densify = tracks == "dense"
     conf.keypoints.adjust = False
-    root = work / f"{name}_{tracks}"
+    root = work / f"{name}_{tracks}_{intrinsics}"
     shutil.rmtree(root / "ws", ignore_errors=True)
     (root / "feature").mkdir(parents=True, exist_ok=True)  # the denser database stays: it does not depend on KA
     log = root / "colmap.log"
@@ -106,10 +113,13 @@ def fmt(v: float | None, spec: str) -> str:
 @click.option("--descriptors", default="ncc,orientations", show_default=True)
 @click.option("--tracks", "tracks_arg", default="dense", show_default=True,
               help="dense (denser SIFT, the default feature stage) and/or user (the database's own tracks).")
+@click.option("--intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="all", show_default=True,
+              help="What the bundle adjustments may refine (colporf's --refine-intrinsics).")
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-keypoints"), show_default=True)
 @click.option("--quick", is_flag=True, help="The bundled scene, ncc only.")
 @click.option("--json-out", type=click.Path(path_type=Path))
-def main(scenes: str, descriptors: str, tracks_arg: str, work: Path, quick: bool, json_out: Path | None) -> None:
+def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: Path, quick: bool,
+         json_out: Path | None) -> None:
     from colporf.cli import setup_logging
 
     setup_logging(quiet=True, verbose=False)
@@ -118,7 +128,7 @@ def main(scenes: str, descriptors: str, tracks_arg: str, work: Path, quick: bool
     rows = []
     for scene in scenes.split(","):
         for tracks in tracks_arg.split(","):
-            rows += run_scene(scene, tracks, descriptors.split(","), work, show_progress=False)
+            rows += run_scene(scene, tracks, descriptors.split(","), intrinsics, work, show_progress=False)
             r0 = rows[-1]
             print(f"# {scene} ({tracks} tracks) done, peak RSS {r0['peak_rss_gib']:.2f} GiB", flush=True)
     print(f"{'scene':8} {'tracks':6} {'variant':16} {'rot deg':>8} {'held-out px':>11} {'s':>7} {'KA s':>6}"
