@@ -109,6 +109,20 @@ def test_tracks_hold_each_image_once(bundled):
     assert sizes.min() >= 2
 
 
+def test_a_component_with_an_image_twice_is_split_strongest_pairs_first():
+    """Keypoints 0 and 1 of the first image are joined through the two others; the weakest pair's
+    match is the one left out, and no track holds an image twice."""
+    kps = {i: np.zeros((4, 2)) for i in (1, 2, 3)}
+    pairs = [(1, 2), (2, 3), (1, 3)]
+    index = [np.array([[0, 0], [2, 2], [3, 3]]), np.array([[0, 0], [2, 2]]), np.array([[1, 0]])]  # 3, 2, 1 inliers
+    tracks, edges = build_tracks(Matches(pairs, index, kps), [1, 2, 3])
+    nodes = list(zip(tracks.image.tolist(), tracks.keypoint.tolist()))
+    assert (0, 1) not in nodes and tracks.num_tracks == 3  # the weak match's keypoint is cut off
+    first = {n for n, t in zip(nodes, tracks.track) if t == tracks.track[nodes.index((0, 0))]}
+    assert first == {(0, 0), (1, 0), (2, 0)}
+    assert len(edges) == 5  # all but the weak match
+
+
 @pytest.mark.parametrize("descriptor", ["ncc", "orientations"])
 def test_jittered_keypoints_come_back(bundled, descriptor: str):
     gt, ids, images, matches, shapes = bundled
@@ -123,8 +137,8 @@ def test_jittered_keypoints_come_back(bundled, descriptor: str):
 
 
 def test_plain_images_move_nothing(bundled):
-    """Images with no texture left (the bundled ones at 2 % contrast, blurred): no keypoint moves,
-    so nothing gets worse."""
+    """Images with no texture left (the bundled ones at 2 % contrast): no keypoint moves, so nothing
+    gets worse."""
     gt, ids, images, matches, shapes = bundled
     pixels = images.pixels.astype(np.float64)
     plain = ImageStore(np.round(128 + 0.02 * (pixels - pixels.mean())).astype(np.uint8), images.offsets,
