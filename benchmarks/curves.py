@@ -68,9 +68,9 @@ class FeatureCache:
         self.work, self.saved, self.scene = work, {}, ""
         self.original = cref.feature_stage
 
-    def __call__(self, ws, conf, ev_in, stages, log, show_progress):
+    def __call__(self, ws, conf, ev_in, stages, *args):  # args: folder, log, show_progress, images, image ids
         if self.scene not in self.saved:
-            feat, start, ev = self.original(ws, conf, ev_in, stages, log, show_progress)
+            feat, start, ev = self.original(ws, conf, ev_in, stages, *args)
             db = self.work / f"{self.scene}_features.db"
             shutil.copyfile(feat.database, db)
             self.saved[self.scene] = (FeatureResult(feat.rec, db, feat.groups, feat.log), start, ev,
