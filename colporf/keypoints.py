@@ -68,6 +68,13 @@ class Tracks:
         return int(self.track.max()) + 1 if len(self.track) else 0
 
 
+def _flat(per_image: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-image arrays concatenated, and where each image's rows start (node ``(k, j)`` is row
+    ``base[k] + j``)."""
+    base = np.concatenate([[0], np.cumsum([len(a) for a in per_image])[:-1]]).astype(np.int64)
+    return np.concatenate(per_image), base
+
+
 def _greedy_split(nodes: np.ndarray, image: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """Track labels of ``nodes`` (a component where an image appears twice) from its ``edges``,
     taken in order: two partial tracks are joined only if they share no image (union-find)."""
@@ -96,8 +103,7 @@ def _greedy_split(nodes: np.ndarray, image: np.ndarray, edges: np.ndarray) -> np
 def build_tracks(matches: Matches, image_ids: list[int]) -> tuple[Tracks, np.ndarray]:
     """Tracks of the verified matches, and their edges ([E x 2] node indices, both in one track)."""
     pos = {i: k for k, i in enumerate(image_ids)}
-    counts = np.array([len(matches.keypoints.get(i, ())) for i in image_ids], np.int64)
-    base = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    _, base = _flat([matches.keypoints.get(i, np.zeros((0, 2))) for i in image_ids])
     keys, strength = [], []
     for (a, b), idx in zip(matches.pairs, matches.index):
         keys.append(np.stack([base[pos[a]] + idx[:, 0], base[pos[b]] + idx[:, 1]], 1))
@@ -170,8 +176,8 @@ def relative_warps(tracks: Tracks, shapes: list[np.ndarray], scale: np.ndarray) 
     """[K x 2 x 2]: maps the reference's window offsets (stored px) onto each node's, from the SIFT
     frames (rotation and scale between the views); singular values clamped to ``MAX_WARP``, a frame
     that is degenerate gives the identity."""
-    base = np.concatenate([[0], np.cumsum([len(a) for a in shapes])[:-1]]).astype(np.int64)
-    A = np.concatenate(shapes)[base[tracks.image] + tracks.keypoint]
+    A, base = _flat(shapes)
+    A = A[base[tracks.image] + tracks.keypoint]
     A = A / scale[tracks.image].mean(1)[:, None, None]  # full-resolution px -> stored px
     ok = np.abs(np.linalg.det(A)) > 1e-9
     A[~ok] = np.eye(2)
@@ -388,11 +394,9 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
     (:func:`read_shapes`) turn each window into its reference's frame; None: windows as they are."""
     t0 = time.perf_counter()
     tracks, _ = build_tracks(matches, image_ids)
-    uv = np.zeros((len(tracks.image), 2))
-    for k, i in enumerate(image_ids):
-        sel = tracks.image == k
-        if sel.any():
-            uv[sel] = matches.keypoints[i][tracks.keypoint[sel]]
+    all_kp, base = _flat([matches.keypoints.get(i, np.zeros((0, 2))) for i in image_ids])
+    rows = base[tracks.image] + tracks.keypoint  # each node's row in ``all_kp``
+    uv = all_kp[rows]
     radius = crop_radius(conf)
     windows, origin = extract_windows(images, tracks, uv, radius, show_progress)
     xy = uv / images.scale[tracks.image] - 0.5 - origin  # node position inside its window
@@ -420,11 +424,9 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
             delta, ok = solve(desc, start, ref, movable, conf)
         offsets[sl] = delta.double().numpy() * images.scale[tracks.image[sl]]
         moved[sl] = ok.numpy()
-    out = {i: matches.keypoints[i].copy() for i in image_ids if i in matches.keypoints}
-    for k, i in enumerate(image_ids):
-        sel = (tracks.image == k) & moved
-        if sel.any():
-            out[i][tracks.keypoint[sel]] += offsets[sel]
+    adjusted = all_kp.copy()
+    adjusted[rows[moved]] += offsets[moved]
+    out = {i: adjusted[b:b + len(matches.keypoints[i])] for i, b in zip(image_ids, base) if i in matches.keypoints}
     disp = np.linalg.norm(offsets[moved], axis=1)
     stats = {"descriptor": conf.descriptor, "tracks": tracks.num_tracks, "keypoints_in_tracks": int(len(uv)),
              "keypoints_moved": int(moved.sum()),

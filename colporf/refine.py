@@ -122,6 +122,12 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
                   start=start), stats
 
 
+def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
+    """What report.json records of a held-out comparison: pairs, matches scored, mean per candidate."""
+    return {"pairs": len(ws.heldout), "matches": len(next(iter(d.values()))),
+            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+
+
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
     """Keep the adjusted keypoints' cameras only if the held-out pairs' matches agree better with
@@ -134,8 +140,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     keep, the largest (+0.06 deg, without the affine window correction) at 0.0004 px of held-out
     difference. Without held-out pairs, the database check alone."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
-    held = {"pairs": len(ws.heldout), "matches": len(d["with"]),
-            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    held = heldout_summary(ws, d)
     if len(d["with"]) < 2:
         kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
     else:
@@ -195,8 +200,7 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
     truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
     matches cannot see is one that does not matter to them."""
     d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
-    held = {"pairs": len(ws.heldout), "matches": len(d["joint"]),
-            "sampson_px": {k: float(v.mean()) if len(v) else None for k, v in d.items()}}
+    held = heldout_summary(ws, d)
     if len(d["joint"]) < 2:
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
         stages["joint_stage"].update(decided_by="evidence", heldout=held)
