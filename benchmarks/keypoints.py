@@ -66,7 +66,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     conf.keypoints.adjust = False
     root = work / f"{name}_{tracks}_{intrinsics}"
     shutil.rmtree(root / "ws", ignore_errors=True)
-    (root / "feature").mkdir(parents=True, exist_ok=True)  # the denser database stays: it does not depend on KA
+    (root / "feature").mkdir(parents=True, exist_ok=True)  # the denser database stays: KA does not change it
     log = root / "colmap.log"
     rec = read_model(sparse)
     ws = build_workspace(rec, images_dir, database, root / "ws", conf.holdout)
@@ -96,8 +96,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
         kept = cref.keypoint_gate(ws, start, ka.rec, evidence(ka.rec, ws, log), ev_start, ev_in, stats, st)
         held = st["keypoint_adjustment"]["heldout"]["sampson_px"]
         rows.append({"scene": name, "tracks": tracks, "variant": f"KA {descriptor}",
-                     "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds, "ka_seconds": stats["seconds"],
-                     "kept": kept, "ka": stats})
+                     "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds,
+                     "ka_seconds": stats["seconds"], "kept": kept, "ka": stats})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     for r in rows:
         r["peak_rss_gib"] = peak
