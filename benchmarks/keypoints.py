@@ -77,19 +77,22 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     feat, start, ev_start = cref.feature_stage(ws, conf, ev_in, stages, root / "feature", log, show_progress, images,
                                                ids)
     feature_s = time.perf_counter() - t0
-    share = "feature_stage_cameras_apart" not in stages
+    shared = stages["feature_stage"].get("tracks_used", False)
     base = heldout_distances({"input": ws.rec, "start": start}, ws.heldout)
     rows = [{"scene": name, "tracks": tracks, "variant": "input", "rotation_deg": score(ws.rec, ws, gt),
              "heldout_px": float(base["input"].mean())},
             {"scene": name, "tracks": tracks, "variant": "no KA", "rotation_deg": score(start, ws, gt),
              "heldout_px": float(base["start"].mean()), "seconds": feature_s,
              "kept": {k: v["kept"] for k, v in stages.items()}}]
+    rows += [{"scene": name, "tracks": tracks, "variant": k.replace("feature_stage", "candidate").replace("_cameras", ""),
+              "rotation_deg": None, "heldout_px": v["heldout_px"], "kept": v["kept"]}
+             for k, v in stages.items() if k.startswith("feature_stage")]
     for descriptor in descriptors:
         conf.keypoints.descriptor = descriptor
         for leftover in ("database_ka.db", "keypoints.json"):
             (root / "feature" / leftover).unlink(missing_ok=True)
         t = time.perf_counter()
-        ka, stats = cref.adjusted_features(ws, conf, feat, start, share, root / "feature", log, show_progress, images,
+        ka, stats = cref.adjusted_features(ws, conf, feat, start, shared, root / "feature", log, show_progress, images,
                                            ids)
         seconds = time.perf_counter() - t
         st: dict = {}
@@ -97,7 +100,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
         held = st["keypoint_adjustment"]["heldout"]["sampson_px"]
         rows.append({"scene": name, "tracks": tracks, "variant": f"KA {descriptor}",
                      "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds,
-                     "ka_seconds": stats["seconds"], "kept": kept, "ka": stats})
+                     "ka_seconds": stats["seconds"], "kept": kept, "ka": stats,
+                     "gate": st["keypoint_adjustment"]["heldout"]})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     for r in rows:
         r["peak_rss_gib"] = peak

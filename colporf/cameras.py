@@ -3,68 +3,195 @@ where a camera model can be inverted.
 
 COLMAP's default (``ImageReader.single_camera 0``) gives every image its own camera, and SfM
 then fits each one separately: on a phone capture of 58 photos the focal lengths range from
-689 to 1829 px around 1380. Refining each such camera on its own lets focal length, principal
-point and distortion absorb pose error (a bundle adjustment freeing four distortion terms per
-image ran away on a 96-image capture). So cameras with the same model and image size whose
-parameters agree are refined as one physical camera, and what is freed is set by how many
-images and observations support it.
+689 to 1829 px around 1380; on a 96-photo capture of one camera from 389 to 4897 px, with
+distortions that cannot be inverted over the image. Refining each such camera on its own lets
+focal length, principal point and distortion absorb pose error, and their fitted values say
+little about which photos one camera took. So the candidate physical cameras come from what the
+photos say (:func:`physical_groups`: EXIF make, model and focal length where present, camera
+model, image size, portrait or landscape), whatever their fitted intrinsics; a group is refined
+as one camera, and the held-out pairs decide whether that grouping is kept. A photo turned by a
+quarter turn shares its group's parameters with the axes swapped (:func:`turned`): COLMAP cannot
+say so, so the written cameras stay one per image, consistent with each other.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pycolmap
+from PIL import Image as PILImage
 
-FOCAL_AGREE = 0.10  # relative focal difference from the group's median within which cameras are one camera
-PP_AGREE = 0.02  # principal point difference, fraction of the image diagonal
+from . import logger
+
+MIN_FOCAL_TOLERANCE = 0.05  # a group's focal length may move this fraction from where it started ...
+MAX_FOCAL_TOLERANCE = 0.5  # ... or up to this much, as far as its members' fitted focal lengths spread
+MIN_PP_TOLERANCE = 0.02  # the same for the principal point, as a fraction of the image diagonal
+MAX_PP_TOLERANCE = 0.1
+REPOSE_MIN_INLIERS = 12  # 2D-3D inliers an image needs to be re-posed with its group's camera
+TURNS = {  # quarter turn t -> parameter -> (source parameter, sign, offset by "width" or "height" of the source)
+    1: {"fx": ("fy", 1, None), "fy": ("fx", 1, None), "cx": ("cy", -1, "height"), "cy": ("cx", 1, None),
+        "p1": ("p2", 1, None), "p2": ("p1", -1, None), "sx1": ("sy1", -1, None), "sy1": ("sx1", 1, None)},
+    -1: {"fx": ("fy", 1, None), "fy": ("fx", 1, None), "cx": ("cy", 1, None), "cy": ("cx", -1, "width"),
+         "p1": ("p2", -1, None), "p2": ("p1", 1, None), "sx1": ("sy1", 1, None), "sy1": ("sx1", -1, None)},
+}
+RADIAL = {"f", "k", "k1", "k2", "k3", "k4", "k5", "k6", "omega"}  # unchanged by a quarter turn
 
 
 @dataclass
 class CameraGroup:
-    """Cameras refined as one: ``camera_ids`` share the parameters of ``camera``."""
+    """Cameras refined as one: ``camera_ids`` share the parameters of ``camera`` (the group's
+    frame), each turned by ``turns`` quarter turns (:func:`turned`; 0 where absent)."""
 
     camera_ids: list[int]
     image_ids: list[int]
-    camera: pycolmap.Camera  # the shared initial parameters (element-wise median), id of the first member
+    camera: pycolmap.Camera  # the shared initial parameters, id of the first member
     free: str = "none"  # none | focal-pp | all: what the evidence supports (see ``set_freedom``)
     initial: pycolmap.Camera | None = None  # ``camera`` as grouped, before any refinement
+    turns: dict[int, int] = field(default_factory=dict)
+    focal_tolerance: float = MIN_FOCAL_TOLERANCE  # relative focal change beyond which a BA ran away
+    pp_tolerance: float = MIN_PP_TOLERANCE  # principal point shift (fraction of the diagonal) likewise
 
     def __post_init__(self) -> None:
         if self.initial is None:
             self.initial = pycolmap.Camera(self.camera.todict())
 
+    def member(self, cam_id: int) -> pycolmap.Camera:
+        """The group's camera as COLMAP camera ``cam_id`` sees it."""
+        cam = turned(self.camera, self.turns.get(cam_id, 0))
+        cam.camera_id = cam_id
+        return cam
 
-def group_cameras(rec: pycolmap.Reconstruction, image_ids: list[int], share: bool = True) -> list[CameraGroup]:
-    """Cameras of the same model and size whose focal length and principal point agree with
-    their group's median, grouped (if ``share``); every other camera is a group of its own."""
+    def describe(self) -> dict:
+        """What report.json records of the group."""
+        return {"camera_ids": self.camera_ids, "images": len(self.image_ids), "model": self.camera.model_name,
+                "size": [self.camera.width, self.camera.height], "refined": self.free,
+                "turned": sorted(c for c in self.camera_ids if self.turns.get(c)),
+                "params": list(map(float, self.camera.params))}
+
+
+def can_turn(cam: pycolmap.Camera) -> bool:
+    return set(cam.params_info.replace(" ", "").split(",")) <= RADIAL | set(TURNS[1])
+
+
+def turned(cam: pycolmap.Camera, turn: int) -> pycolmap.Camera:
+    """``cam`` for its images turned by a quarter turn clockwise (``turn`` 1: pixel (u, v) goes to
+    (H - v, u), camera axes x' = -y, y' = x) or counter-clockwise (-1: (v, W - u)); 0 is a copy.
+    Exact for the pinhole part, radial terms are unchanged, tangential and thin-prism terms rotate."""
+    out = pycolmap.Camera(cam.todict())
+    if turn == 0:
+        return out
+    names = cam.params_info.replace(" ", "").split(",")
+    src = dict(zip(names, cam.params))
+    size = {"width": cam.width, "height": cam.height}
+    params = []
+    for name in names:
+        if name in RADIAL:
+            params.append(src[name])
+            continue
+        other, sign, offset = TURNS[turn][name]
+        params.append(sign * src[other] + (size[offset] if offset else 0.0))
+    out.width, out.height = cam.height, cam.width
+    out.params = params
+    return out
+
+
+def turn_rotation(turn: int) -> np.ndarray:
+    """The camera axes of a turned image from the group's: x_turned = R x_group."""
+    c, s = np.cos(turn * np.pi / 2), np.sin(turn * np.pi / 2)
+    return np.array([[round(c), -round(s), 0.0], [round(s), round(c), 0.0], [0.0, 0.0, 1.0]])
+
+
+def turn_pixels(uv: np.ndarray, turn: int, size: tuple[int, int]) -> np.ndarray:
+    """Pixels of a turned image (COLMAP coordinates) in the group's frame, whose size is ``size``."""
+    w, h = size
+    u, v = uv[:, 0], uv[:, 1]
+    if turn == 1:  # (u', v') = (h - v, u)
+        return np.stack([v, h - u], 1)
+    if turn == -1:  # (u', v') = (v, w - u)
+        return np.stack([w - v, u], 1)
+    return uv.copy()
+
+
+def photo_tags(path: Path) -> tuple:
+    """(make, model, focal length in mm) from a photo's EXIF, or () where it has none."""
+    try:
+        with PILImage.open(path) as im:
+            exif = im.getexif()
+            focal = exif.get_ifd(0x8769).get(0x920A)
+    except Exception:  # an unreadable or EXIF-less file says nothing
+        return ()
+    make, model = exif.get(0x010F), exif.get(0x0110)
+    if not (make or model):
+        return ()
+    return (str(make or "").strip(), str(model or "").strip(), round(float(focal), 2) if focal else None)
+
+
+def physical_groups(rec: pycolmap.Reconstruction, image_ids: list[int], tags: dict[int, tuple]) -> list[CameraGroup]:
+    """Candidate physical cameras from what the photos say, whatever their fitted intrinsics:
+    COLMAP cameras whose first image's EXIF ``tags`` (make, model, focal length; see
+    :func:`photo_tags`), camera model and image size (either orientation) agree form one group.
+    The orientation most of its images have is the group's frame; the others join it turned
+    (:func:`turn_direction`). The shared start is the members' median in that frame, without
+    distortion where the median's would not be invertible over the image."""
     images_of: dict[int, list[int]] = {}
     for i in image_ids:
         images_of.setdefault(rec.images[i].camera_id, []).append(i)
-    by_kind: dict[tuple, list[int]] = {}
+    by_key: dict[tuple, list[int]] = {}
     for cam_id in sorted(images_of):
         cam = rec.cameras[cam_id]
-        by_kind.setdefault((cam.model_name, cam.width, cam.height), []).append(cam_id)
+        side = (max(cam.width, cam.height), min(cam.width, cam.height)) if can_turn(cam) else (cam.width, cam.height)
+        by_key.setdefault((cam.model_name, side, tags.get(images_of[cam_id][0], ())), []).append(cam_id)
     groups = []
-    for members in by_kind.values():
-        cams = [rec.cameras[c] for c in members]
-        focal = np.array([c.mean_focal_length() for c in cams])
-        pp = np.array([[c.principal_point_x, c.principal_point_y] for c in cams])
-        diag = float(np.hypot(cams[0].width, cams[0].height))
-        agree = (np.abs(focal / np.median(focal) - 1) <= FOCAL_AGREE) & (
-            np.linalg.norm(pp - np.median(pp, axis=0), axis=1) <= PP_AGREE * diag)
-        if not share:
-            agree[:] = False
-        if agree.sum() >= 2:
-            shared = [c for c, a in zip(members, agree) if a]
-            cam = pycolmap.Camera(rec.cameras[shared[0]].todict())
-            cam.params = np.median(np.stack([rec.cameras[c].params for c in shared]), axis=0)
-            groups.append(CameraGroup(shared, [i for c in shared for i in images_of[c]], cam))
-        for c, a in zip(members, agree):
-            if not a or agree.sum() < 2:
-                groups.append(CameraGroup([c], list(images_of[c]), pycolmap.Camera(rec.cameras[c].todict())))
+    for members in by_key.values():
+        cams = {c: rec.cameras[c] for c in members}
+        landscape = sum(len(images_of[c]) * (cams[c].width >= cams[c].height) for c in members)
+        wide = landscape * 2 >= sum(len(images_of[c]) for c in members)
+        native = [c for c in members if (cams[c].width >= cams[c].height) == wide or cams[c].width == cams[c].height]
+        turn = turn_direction([cams[c] for c in native], [cams[c] for c in members if c not in native])
+        turns = {c: turn for c in members if c not in native}
+        frame = np.stack([turned(cams[c], -turns.get(c, 0)).params for c in members])
+        cam = turned(cams[native[0]], 0)
+        cam.params = np.median(frame, axis=0)
+        if invertible_fraction(cam) < 1.0:
+            cam.params = [0.0 if k in cam.extra_params_idxs() else p for k, p in enumerate(cam.params)]
+        focal = frame[:, cam.focal_length_idxs()].mean(1)
+        spread = float(np.percentile(np.abs(focal / np.median(focal) - 1), 75))
+        pp = frame[:, cam.principal_point_idxs()]
+        pp_spread = float(np.percentile(np.linalg.norm(pp - np.median(pp, 0), axis=1), 75))
+        diag = float(np.hypot(cam.width, cam.height))
+        cam.camera_id = members[0]
+        groups.append(CameraGroup(
+            members, [i for c in members for i in images_of[c]], cam, turns=turns,
+            focal_tolerance=float(np.clip(2 * spread, MIN_FOCAL_TOLERANCE, MAX_FOCAL_TOLERANCE)),
+            # members that disagree on the focal length (SfM over-fits) say little of the principal
+            # point either, even where it was never refined (tank: all at the centre, 31 px off it)
+            pp_tolerance=float(np.clip(max(2 * pp_spread / diag, spread), MIN_PP_TOLERANCE, MAX_PP_TOLERANCE))))
     return groups
+
+
+def turn_direction(native: list[pycolmap.Camera], others: list[pycolmap.Camera]) -> int:
+    """The quarter turn (1 clockwise, -1 counter-clockwise) that brings the turned cameras'
+    fitted principal points closest to the others' (a tie, e.g. all at the centre, is
+    clockwise: the difference is then only the principal point's offset from the centre, which
+    the bundle adjustment refines)."""
+    if not native or not others:
+        return 1
+    ref = np.median([[c.principal_point_x, c.principal_point_y] for c in native], axis=0)
+    cost = {}
+    for t in (1, -1):
+        pp = np.median([[u.principal_point_x, u.principal_point_y] for c in others for u in [turned(c, -t)]], axis=0)
+        cost[t] = float(np.linalg.norm(pp - ref))
+    return -1 if cost[-1] < cost[1] - 0.5 else 1
+
+
+def apart_groups(rec: pycolmap.Reconstruction, image_ids: list[int]) -> list[CameraGroup]:
+    """Every COLMAP camera on its own."""
+    images_of: dict[int, list[int]] = {}
+    for i in image_ids:
+        images_of.setdefault(rec.images[i].camera_id, []).append(i)
+    return [CameraGroup([c], images_of[c], pycolmap.Camera(rec.cameras[c].todict())) for c in sorted(images_of)]
 
 
 def set_freedom(groups: list[CameraGroup], observations: dict[int, int], mode: str, min_images: int,
@@ -90,9 +217,15 @@ def image_observations(rec: pycolmap.Reconstruction) -> dict[int, int]:
     return {i: im.num_points3D for i, im in rec.images.items() if im.has_pose}
 
 
+def _turned_pose(pose: pycolmap.Rigid3d, turn: int) -> pycolmap.Rigid3d:
+    """cam_from_world of the image turned by ``turn`` from that of the unturned one."""
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(turn_rotation(turn)), np.zeros(3)) * pose
+
+
 def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolmap.Reconstruction:
     """A copy of ``rec`` (posed images and points) in which each group is one camera, for a
-    bundle adjustment that shares its parameters. Image ids are kept; frames are trivial."""
+    bundle adjustment that shares its parameters: a turned image's keypoints and pose are turned
+    back into the group's frame. Image ids are kept; frames are trivial."""
     out = pycolmap.Reconstruction()
     for g in groups:
         cam = pycolmap.Camera(g.camera.todict())
@@ -100,9 +233,11 @@ def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolm
         out.add_camera_with_trivial_rig(cam)
         for image_id in g.image_ids:
             src = rec.images[image_id]
-            image = pycolmap.Image(name=src.name, points2D=pycolmap.Point2DList(
-                [pycolmap.Point2D(p.xy) for p in src.points2D]), camera_id=cam.camera_id, image_id=image_id)
-            out.add_image_with_trivial_frame(image, src.cam_from_world())
+            turn = g.turns.get(src.camera_id, 0)
+            uv = turn_pixels(np.array([p.xy for p in src.points2D]).reshape(-1, 2), turn, (cam.width, cam.height))
+            image = pycolmap.Image(name=src.name, points2D=pycolmap.Point2DList([pycolmap.Point2D(x) for x in uv]),
+                                   camera_id=cam.camera_id, image_id=image_id)
+            out.add_image_with_trivial_frame(image, _turned_pose(src.cam_from_world(), -turn))
     for point in rec.points3D.values():
         track = pycolmap.Track()
         for el in point.track.elements:
@@ -116,17 +251,54 @@ def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolm
 def apply_groups(rec: pycolmap.Reconstruction, grouped: pycolmap.Reconstruction,
                  groups: list[CameraGroup]) -> pycolmap.Reconstruction:
     """``rec`` (its layout: cameras, rigs, frames) with the poses and group intrinsics of
-    ``grouped``, and no points (they are re-triangulated in that layout)."""
+    ``grouped`` (turned back for turned members), and no points (they are re-triangulated in
+    that layout)."""
     out = pycolmap.Reconstruction(rec)
     for g in groups:
         g.camera = pycolmap.Camera(grouped.cameras[g.camera_ids[0]].todict())
         for cam_id in g.camera_ids:
-            out.cameras[cam_id].params = g.camera.params
+            out.cameras[cam_id].params = g.member(cam_id).params
         for image_id in g.image_ids:
             image = out.images[image_id]
-            out.frames[image.frame_id].set_cam_from_world(image.camera_id, grouped.images[image_id].cam_from_world())
+            pose = _turned_pose(grouped.images[image_id].cam_from_world(), g.turns.get(image.camera_id, 0))
+            out.frames[image.frame_id].set_cam_from_world(image.camera_id, pose)
     for point_id in list(out.point3D_ids()):
         out.delete_point3D(point_id)
+    return out
+
+
+def onto_groups(rec: pycolmap.Reconstruction, groups: list[CameraGroup], tol: float = 1e-6) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` in which every camera has its group's parameters, and every image whose
+    camera that changed is posed again with them, on its triangulated keypoints (robust absolute
+    pose, then refinement): poses an SfM fitted together with per-image intrinsics that were off
+    would otherwise start the shared bundle adjustment far from its optimum. An image with too
+    few inliers keeps its pose. Points are kept (re-triangulate before trusting them)."""
+    out = pycolmap.Reconstruction(rec)
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.random_seed = 0
+    moved = kept = 0
+    for g in groups:
+        for cam_id in g.camera_ids:
+            cam = g.member(cam_id)
+            before = np.asarray(out.cameras[cam_id].params)
+            out.cameras[cam_id].params = cam.params
+            if np.allclose(before, cam.params, rtol=tol, atol=tol):
+                continue
+            for image_id in (i for i in g.image_ids if out.images[i].camera_id == cam_id):
+                image = out.images[image_id]
+                obs = [(p.xy, out.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+                found = None
+                if len(obs) >= REPOSE_MIN_INLIERS:
+                    uv, xyz = (np.array(v, dtype=np.float64) for v in zip(*obs))
+                    found = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, cam, opts)
+                if found is not None and int(np.sum(found["inlier_mask"])) >= REPOSE_MIN_INLIERS:
+                    out.frames[image.frame_id].set_cam_from_world(cam_id, found["cam_from_world"])
+                    moved += 1
+                else:
+                    kept += 1
+    if moved or kept:
+        logger.info("cameras: %d images posed again with their group's camera (%d kept their pose: too few"
+                    " inliers)", moved, kept)
     return out
 
 

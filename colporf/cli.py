@@ -118,7 +118,8 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
         apply_overrides(conf, list(overrides))
         refine_main(conf, sparse_dir, images_dir, out_dir, database=database, overwrite=overwrite,
                     show_progress=not quiet, resume=resume)
-        click.echo(f"colporf: refined model written to {out_dir} (report: {out_dir / 'report.json'})")
+        line = json.loads((out_dir / "report.json").read_text())["summary"]["line"]
+        click.echo(f"colporf: {line}\ncolporf: refined model written to {out_dir} (report: {out_dir / 'report.json'})")
 
     run_guarded(job, verbose)
 

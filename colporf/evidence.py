@@ -1,20 +1,15 @@
-"""The ground-truth-free check of every stage: the user's own verified matches, triangulated with a
-stage's poses and cameras.
+"""The ground-truth-free checks of every stage.
 
-A stage is kept only if, on these same correspondences, its mean reprojection error is not
-higher and no fewer observations survive COLMAP's triangulation (with its usual 4 px
-filter) than with the cameras the stage started from, up to ``OBSERVATION_NOISE``: the
-triangulator moves a handful of observations across its filter whatever the cameras (DTU
-scan65: a feature stage that took the rotation error from 0.70 to 0.19 deg and the mean error
-from 0.579 to 0.574 px kept 24254 of 24259 observations, -0.02 %). Neither stage is fitted to
-these matches directly: the feature stage uses its own denser SIFT, the joint stage renders
-pixels (the input was fitted to them by the user's SfM, which favours it).
-
-That check cannot tell the feature stage from the joint stage (both are near the same optimum
-and both saw these matches, one through its BA tracks, the other through the epipolar term), so
-the choice between them is made on pairs that no stage saw (``Workspace.heldout``): the Sampson
-distances of their matches under each stage's poses and cameras (:func:`heldout_distances`),
-compared match by match (:func:`significantly_lower`).
+Every stage is decided on pairs that no stage saw (``Workspace.heldout``): the Sampson distances
+of their verified matches under each candidate's poses and cameras (:func:`heldout_distances`),
+compared match by match (:func:`significantly_lower`) or by their mean. The user's other verified
+matches, triangulated with a candidate's cameras (:func:`evidence`), are only a sanity bound
+(:meth:`Evidence.sane`): the input's SfM and every bundle adjustment fitted exactly those matches,
+so lower-is-better on them favours whatever was fitted (real capture tank: its per-image cameras
+refined apart gave 0.707 px on them against the input's 0.724, and 1.112 px against 0.914 on the
+held-out pairs). Without held-out pairs (a project too small to spare any), the old rule applies:
+not worse on those matches (:meth:`Evidence.not_worse_than`, up to ``OBSERVATION_NOISE``: the
+triangulator moves a handful of observations across its 4 px filter whatever the cameras).
 """
 
 from __future__ import annotations
@@ -35,6 +30,8 @@ HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC thre
 # wrong matches a verified pair still holds weigh the same under every candidate
 HELDOUT_Z = 2.0  # standard errors of the paired difference that make held-out distances significantly lower
 OBSERVATION_NOISE = 0.001  # relative loss of observations below which two camera sets count as equal
+SANE_LOSS = 0.05  # a stage that loses more of the database's observations than this is refused ...
+SANE_ERROR = 1.5  # ... and one whose mean reprojection error on them grows beyond this factor
 
 
 @dataclass(frozen=True)
@@ -46,6 +43,14 @@ class Evidence:
     def not_worse_than(self, other: "Evidence") -> bool:
         return (self.mean_reprojection_error_px <= other.mean_reprojection_error_px
                 and self.observations >= (1 - OBSERVATION_NOISE) * other.observations)
+
+    def sane(self, other: "Evidence") -> bool:
+        """The sanity bound when held-out pairs decide: not many observations lost, the error not
+        blown up. Not lower-is-better: the input's SfM, and every bundle adjustment, fitted these
+        very matches (tank's per-image cameras apart: 0.707 px against the input's 0.724 on them,
+        1.112 px against 0.914 Sampson on the held-out pairs)."""
+        return (self.observations >= (1 - SANE_LOSS) * other.observations
+                and self.mean_reprojection_error_px <= SANE_ERROR * other.mean_reprojection_error_px)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -27,14 +27,13 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
-from .cameras import (CameraGroup, apply_groups, group_cameras, image_observations, intrinsics_change,
-                      invertible_fraction, regrouped, set_freedom)
+from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
+                      invertible_fraction, onto_groups, photo_tags, physical_groups, regrouped, set_freedom)
 from .config import FeatureConfig
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, check_finite, native_stderr_to, triangulate
 
-MAX_FOCAL_CHANGE = 0.05  # the stage may move a camera's focal length by this fraction of where it started ...
-MAX_PP_CHANGE = 0.02  # ... and its principal point by this fraction of the image diagonal
+DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
 
 @dataclass
@@ -150,14 +149,15 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
 
 
-def implausible(before: pycolmap.Camera, after: pycolmap.Camera) -> str:
-    """Why a bundle adjustment's camera is not believable, or ''."""
+def implausible(g: CameraGroup, after: pycolmap.Camera) -> str:
+    """Why a bundle adjustment's camera for group ``g`` is not believable, or ''."""
+    before = g.initial
     df, dpp = intrinsics_change(before, after)
     if not np.all(np.isfinite(after.params)):
         return "non-finite parameters"
-    if abs(df) > MAX_FOCAL_CHANGE:
+    if abs(df) > g.focal_tolerance:
         return f"focal length {100 * df:+.1f} %"
-    if dpp > MAX_PP_CHANGE * np.hypot(before.width, before.height):
+    if dpp > g.pp_tolerance * np.hypot(before.width, before.height):
         return f"principal point moved {dpp:.1f} px"
     if invertible_fraction(after) < invertible_fraction(before) - 1e-9:
         return "distortion no longer invertible over the image"
@@ -168,24 +168,29 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
                   log: Path) -> pycolmap.Reconstruction:
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
     ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
-    and no points. A group whose parameters run away (focal length, principal point beyond
-    ``MAX_*_CHANGE``, or a distortion that stops being invertible) is fixed and the BA redone."""
+    and no points. A group whose parameters run away (focal length, principal point beyond its
+    tolerance, or a distortion that stops being invertible) frees less (:data:`DEMOTE`) and the
+    BA is redone."""
     while True:
         grouped = regrouped(rec, groups)
         grouped.update_point_3d_errors()
         error_before = grouped.compute_mean_reprojection_error()
         with native_stderr_to(log):
-            tiers = [t for t in ("all", "focal-pp") if any(g.free == t for g in groups)] or ["none"]
-            for tier in tiers:
-                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free != tier}, threads)
+            # focal length and principal point first, distortion then from there: from a start without
+            # distortion (a physical camera from over-fitted ones) all at once can diverge (tank)
+            steps = [(t, members) for t, members in (("focal-pp", ("focal-pp", "all")), ("all", ("all",)))
+                     if any(g.free in members for g in groups)] or [("none", ())]
+            for tier, members in steps:
+                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free not in members}, threads)
         bad = [(g, why) for g in groups if g.free != "none"
-               for why in [implausible(g.initial, grouped.cameras[g.camera_ids[0]])] if why]
+               for why in [implausible(g, grouped.cameras[g.camera_ids[0]])] if why]
         if not bad:
             break
         for g, why in bad:
-            logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); its intrinsics stay fixed",
-                           g.camera_ids[0], len(g.image_ids), why)
-            g.free = "none"
+            g.free = DEMOTE[g.free]
+            logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); %s", g.camera_ids[0],
+                           len(g.image_ids), why, "its intrinsics stay fixed" if g.free == "none" else
+                           "again with focal length and principal point only")
     out = apply_groups(rec, grouped, groups)
     ids = registered_ids(rec)
     src = np.stack([out.images[i].projection_center() for i in ids])
@@ -197,25 +202,36 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     return out
 
 
+def camera_groups(ws: Workspace, rec: pycolmap.Reconstruction, shared: bool) -> list[CameraGroup]:
+    """The physical cameras the photos say took ``rec``'s images (:func:`physical_groups`, EXIF
+    read from the workspace's links to them), or with ``shared`` false every camera alone."""
+    ids = registered_ids(rec)
+    if not shared:
+        return apart_groups(rec, ids)
+    return physical_groups(rec, ids, {i: photo_tags(ws.images / rec.images[i].name) for i in ids})
+
+
 def observations(rec: pycolmap.Reconstruction) -> int:
     return sum(p.track.length() for p in rec.points3D.values())
 
 
 def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
-           share: bool = True, start: pycolmap.Reconstruction | None = None) -> FeatureResult:
+           shared: bool = True, start: pycolmap.Reconstruction | None = None) -> FeatureResult:
     """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
     alternate while the tracks keep growing: from poses a degree or more off the first
     triangulation keeps few, mostly two-view tracks (DTU scan65 from its 1.8 deg linear-init
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
-    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``share`` refines
-    agreeing cameras as one physical camera; without it every COLMAP camera stands alone.
+    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``shared`` refines
+    the photos' physical cameras (:func:`camera_groups`) as one each, with every image whose
+    camera changes posed again first (:func:`colporf.cameras.onto_groups`); without it every
+    COLMAP camera stands alone.
     ``start`` (workspace names, the input's layout) replaces the input poses and cameras as the
     starting point: a second pass on adjusted keypoints continues from the first pass's result.
     """
     rec = ws.rec if start is None else start
-    groups = group_cameras(rec, registered_ids(rec), share)
+    groups = camera_groups(ws, rec, shared)
     freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
     set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own
     if not (conf.densify or conf.bundle_adjust):
@@ -230,6 +246,10 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
         return FeatureResult(tri, database, groups, history)
     if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
+    if any(not np.allclose(rec.cameras[c].params, g.member(c).params) for g in groups for c in g.camera_ids):
+        tri = triangulate(onto_groups(tri, groups), database, ws.images, ws.root / "triangulation", log)
+        logger.info("triangulation with the group cameras: %d points, %d observations", tri.num_points3D(),
+                    observations(tri))
     set_freedom(groups, image_observations(tri), *freedom)
     n_shared = sum(len(g.camera_ids) > 1 for g in groups)
     logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),

@@ -25,11 +25,11 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
-from .cameras import group_cameras, image_observations, invertible_fraction, set_freedom
+from .cameras import image_observations, invertible_fraction, set_freedom
 from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
-from .features import FeatureResult, adjust, densify
+from .features import FeatureResult, adjust, camera_groups, densify
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .model import PoRFModel
 from .report import make_report, plot_report
@@ -66,45 +66,74 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
                   show_progress: bool, images: ImageStore,
                   image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
-    """Denser SIFT + bundle adjustment, gated on the user's matches: (result, the model the joint
-    stage starts from, its evidence). A shared-camera result that is not kept is retried with
-    every COLMAP camera on its own; if neither is kept, the joint stage starts from the input.
-    Then keypoint adjustment (:func:`keypoint_stage`). The denser database grows in ``folder``
-    (an interrupted run continues it)."""
+    """Denser SIFT + bundle adjustment: (result, the model the joint stage starts from, its
+    evidence). Candidates: the photos' physical cameras each refined as one, and, where that
+    grouped any cameras, every COLMAP camera on its own; the held-out pairs choose among them and
+    the input (:func:`choose_feature_stage`). Then keypoint adjustment (:func:`keypoint_stage`).
+    The denser database grows in ``folder`` (an interrupted run continues it)."""
     f = conf.features
     dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
-    feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
+    physical = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
     if not f.bundle_adjust:
-        return feat, feat.rec, ev_in
-    share = True
-    ev = evidence(feat.rec, ws, log)
-    kept = gate("feature_stage", ev, ev_in, stages)
-    if not kept and any(len(g.camera_ids) > 1 for g in feat.groups):
+        return physical, physical.rec, ev_in
+    candidates = {"feature_stage": physical}
+    if any(len(g.camera_ids) > 1 for g in physical.groups):
         logger.info("feature stage again with every COLMAP camera on its own")
-        share = False
-        feat = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress, share=False)
-        ev = evidence(feat.rec, ws, log)
-        kept = gate("feature_stage_cameras_apart", ev, ev_in, stages)
-    start, ev_start = (feat.rec, ev) if kept else (ws.rec, ev_in)
+        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress,
+                                                           shared=False)
+    name, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
+    # the input kept: keypoint adjustment still works on the candidate the held-out pairs rank first
+    pick = name if name != "input" else min(candidates, key=lambda k: stages[k]["heldout_px"] or 0.0)
+    stages[pick]["tracks_used"] = True
+    feat = candidates[pick]
+    start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
     if not conf.keypoints.adjust:
         return feat, start, ev_start
-    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, share, stages, folder, log, show_progress, images,
-                          image_ids)
+    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, pick == "feature_stage", stages, folder, log,
+                          show_progress, images, image_ids)
+
+
+def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev_in: Evidence, stages: dict,
+                         log: Path) -> tuple[str, dict[str, Evidence]]:
+    """The candidate whose cameras the held-out pairs' matches agree with best, if significantly
+    better than the input's (else "input"); candidates that fail the database's sanity bound
+    (:meth:`Evidence.sane`) are out. Without held-out pairs, the first candidate not worse than
+    the input on the database's matches. Each candidate's figures go into ``stages``."""
+    evs = {k: evidence(c.rec, ws, log) for k, c in candidates.items()}
+    d = heldout_distances({"input": ws.rec, **{k: c.rec for k, c in candidates.items()}}, ws.heldout)
+    judged = len(d["input"]) >= 2
+    if judged:
+        sane = [k for k in candidates if evs[k].sane(ev_in)]
+        best = min(sane, key=lambda k: d[k].mean(), default=None)
+        chosen = best if best is not None and significantly_lower(d[best], d["input"]) else "input"
+    else:
+        chosen = next((k for k in candidates if evs[k].not_worse_than(ev_in)), "input")
+    stages.setdefault("input", {"evidence": ev_in.to_dict(), "kept": True})["heldout_px"] = (
+        float(d["input"].mean()) if judged else None)
+    for k, c in candidates.items():
+        stages[k] = {"evidence": evs[k].to_dict(), "kept": k == chosen, "decided_by": "heldout" if judged else
+                     "evidence", "heldout_px": float(d[k].mean()) if judged else None,
+                     "sane": evs[k].sane(ev_in), "groups": [g.describe() for g in c.groups]}
+    (logger.info if chosen != "input" else logger.warning)(
+        "feature stage: %s kept; held-out Sampson %s px (input %s)", chosen.replace("_", " "),
+        ", ".join(f"{k.replace('feature_stage', '').strip('_') or 'cameras shared'} {stages[k]['heldout_px']:.4f}"
+                  if judged else k for k in candidates), f"{stages['input']['heldout_px']:.4f}" if judged else "-")
+    return chosen, evs
 
 
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
-                   ev_start: Evidence, ev_in: Evidence, share: bool, stages: dict, folder: Path, log: Path,
+                   ev_start: Evidence, ev_in: Evidence, shared: bool, stages: dict, folder: Path, log: Path,
                    show_progress: bool, images: ImageStore,
                    image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
-    ka, stats = adjusted_features(ws, conf, feat, start, share, folder, log, show_progress, images, image_ids)
+    ka, stats = adjusted_features(ws, conf, feat, start, shared, folder, log, show_progress, images, image_ids)
     ev = evidence(ka.rec, ws, log)
     kept = keypoint_gate(ws, start, ka.rec, ev, ev_start, ev_in, stats, stages)
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
-                      share: bool, folder: Path, log: Path, show_progress: bool, images: ImageStore,
+                      shared: bool, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                       image_ids: list[int]) -> tuple[FeatureResult, dict]:
     """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
     bundle adjustment again on them, continuing from ``start``; KA's figures."""
@@ -118,7 +147,7 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
                                            conf.keypoints, show_progress)
         atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
         write_adjusted(feat.database, adjusted_db, adjusted)
-    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, share=share,
+    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, shared=shared,
                   start=start), stats
 
 
@@ -131,20 +160,22 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
     """Keep the adjusted keypoints' cameras only if the held-out pairs' matches agree better with
-    them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate) and
-    the database's matches pass the feature stage's check against the input. Moving keypoints lowers
-    the reprojection error of the moved keypoints by construction, so that error cannot decide.
-    The sign of the held-out difference agreed with the sign of the rotation error's change in 23 of
-    29 benchmark runs with ground truth (descriptors and settings varied on DTU scan65, the plain
-    and the bundled scene); of the others, two were gains it would refuse and four losses it would
-    keep, the largest (+0.06 deg, without the affine window correction) at 0.0004 px of held-out
-    difference. Without held-out pairs, the database check alone."""
+    them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate;
+    significantly better where ``start`` is the input) and the database's matches pass the sanity
+    bound. Moving keypoints lowers the reprojection error of the moved keypoints by construction,
+    so that error cannot decide. The sign of the held-out difference agreed with the sign of the
+    rotation error's change in 23 of 29 benchmark runs with ground truth (descriptors and settings
+    varied on DTU scan65, the plain and the bundled scene); of the others, two were gains it would
+    refuse and four losses it would keep, the largest (+0.06 deg, without the affine window
+    correction) at 0.0004 px of held-out difference. Without held-out pairs, the database check
+    alone."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = heldout_summary(ws, d)
     if len(d["with"]) < 2:
         kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
     else:
-        kept, decided_by = bool(d["with"].mean() < d["without"].mean()) and ev.not_worse_than(ev_in), "heldout"
+        lower = significantly_lower if start is ws.rec else lambda a, b: bool(a.mean() < b.mean())
+        kept, decided_by = lower(d["with"], d["without"]) and ev.sane(ev_in), "heldout"
     stages["keypoint_adjustment"] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
                                      "heldout": held}
     (logger.info if kept else logger.warning)(
@@ -184,7 +215,7 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
     private = feat.database.parent == run.feature  # the denser or adjusted database, else the workspace's
     saved = {"database": feat.database.name if private else None, "groups": feat.groups, "log": feat.log,
              "evidence": ev_start, "start_is_feature": start is feat.rec,
-             "stages": {k: v for k, v in stages.items() if k.startswith(("feature_stage", "keypoint"))}}
+             "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature_stage", "keypoint"))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
     logger.debug("checkpoint: feature stage saved")
     return feat, start, ev_start
@@ -193,9 +224,10 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
                ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
     """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
-    better with the cameras it started from, or the user's matches are worse than with the input
-    cameras (so tolerances cannot add up: real capture 'tank' went 0.724 -> 0.756 px without this);
-    without held-out matches, only if the user's matches are not worse (:func:`gate`). Both measures go into ``stages``. A tie keeps the joint stage:
+    better with the cameras it started from, or agree worse with them than with the input's
+    (significantly better is needed where it started from the input), or the database's matches
+    fail the sanity bound; without held-out matches, only if the user's matches are not worse
+    (:func:`gate`). Both measures go into ``stages``. A tie with its start keeps the joint stage:
     with the iterate average it ended at or below its start in 9 of 12 benchmark runs with ground
     truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
     matches cannot see is one that does not matter to them."""
@@ -205,13 +237,15 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
         kept = gate("joint_stage", ev, ev_start, stages, ev_in)
         stages["joint_stage"].update(decided_by="evidence", heldout=held)
         return kept
-    kept = not significantly_lower(d["start"], d["joint"]) and ev.not_worse_than(ev_in)  # never worse than the input
+    vs_input = (significantly_lower(d["joint"], d["input"]) if start is ws.rec
+                else bool(d["joint"].mean() <= d["input"].mean()))
+    kept = not significantly_lower(d["start"], d["joint"]) and vs_input and ev.sane(ev_in)
     stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held}
     (logger.info if kept else logger.warning)(
         "joint_stage %s: the held-out pairs' matches give %.4f px with its cameras, %.4f px with those it"
-        " started from; the database's matches %.3f px, against %.3f px with the input cameras",
-        "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean(), ev.mean_reprojection_error_px,
-        ev_in.mean_reprojection_error_px)
+        " started from, %.4f px with the input's; the database's matches %.3f px, against %.3f px with the input"
+        " cameras", "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean(), d["input"].mean(),
+        ev.mean_reprojection_error_px, ev_in.mean_reprojection_error_px)
     return kept
 
 
@@ -257,7 +291,7 @@ def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, w
     ids = sorted(ws.names, key=ws.names.get)
     images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress=False)
     f = conf.features
-    groups = group_cameras(ws.rec, ids)
+    groups = camera_groups(ws, ws.rec, shared=True)
     set_freedom(groups, image_observations(ws.rec), conf.intrinsics.mode, f.min_images, f.min_obs_focal,
                 f.min_obs_distortion)
     return build_scene(ws.rec, ids, [ws.names[i] for i in ids], images, read_matches(ws.database, ids), groups,
@@ -327,9 +361,15 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     check_finite(final, "the final triangulation")
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
+    d = heldout_distances({"input": ws.rec, "output": chosen}, ws.heldout)
+    held = {"input": None, "output": None, "change_percent": None, "pairs": len(ws.heldout), "matches": len(d["input"])}
+    if len(d["input"]) >= 2:
+        a, b = float(d["input"].mean()), float(d["output"].mean())
+        held.update(input=a, output=b, change_percent=100 * (b / a - 1) if a > 0 else 0.0)
+    regrouped = [g.describe() for g in feat.groups if len(g.camera_ids) > 1] if start is not ws.rec else []
     timings["total"] = time.perf_counter() - t0
     report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
-                         timings, device)
+                         timings, device, held, regrouped)
     report["resumed"] = resumed
     (out / "report.json").write_text(json.dumps(report, indent=1))
     save_field(out / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])

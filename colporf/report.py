@@ -44,11 +44,34 @@ def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, 
     return flags
 
 
+STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
+               "feature_stage_cameras_apart": "feature stage (cameras apart)",
+               "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage"}
+
+
+def summary_line(summary: dict) -> str:
+    """The run in one line: stages kept, held-out Sampson input -> output, rotation change, regrouping."""
+    kept = ", ".join(STAGE_NAMES.get(k, k) for k in summary["stages_kept"]) or "no stage (the output is the input)"
+    held = summary["heldout_sampson_px"]
+    if held["input"] is not None:
+        held_txt = f"held-out Sampson {held['input']:.4f} -> {held['output']:.4f} px ({held['change_percent']:+.1f} %)"
+    else:
+        held_txt = "no held-out pairs"
+    groups = summary["cameras_regrouped"]
+    regroup = ("; cameras regrouped: " + ", ".join(
+        f"{len(g['camera_ids'])} as one" + (f" ({len(g['turned'])} turned)" if g["turned"] else "") for g in groups)
+        if groups else "")
+    return (f"kept: {kept}; {held_txt}; rotation change mean {summary['mean_rotation_change_deg']:.3f} / max"
+            f" {summary['max_rotation_change_deg']:.3f} deg{regroup}")
+
+
 def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, start: pycolmap.Reconstruction,
                 final: pycolmap.Reconstruction, result: TrainResult, sim: pycolmap.Sim3d, feat: FeatureResult,
-                stages: dict, timings: dict, device: torch.device) -> dict:
+                stages: dict, timings: dict, device: torch.device, heldout: dict, regrouped: list[dict]) -> dict:
     """Everything a person needs to check a run: what each stage changed and whether it was kept
-    (with its evidence), cameras and their groups, losses, settings, timings, warnings."""
+    (with its evidence), cameras and their groups, losses, settings, timings, warnings; ``summary``
+    says it in a few numbers (``heldout``: mean Sampson px of the held-out pairs, input and output;
+    ``regrouped``: the physical cameras the output shares)."""
     ids = scene.image_ids
     (R_in, C_in), (R_st, _), (R_new, C_new) = _poses(rec, ids), _poses(start, ids), _poses(final, ids)
     rot, rot_feat = rotation_angle_deg(R_in, R_new), rotation_angle_deg(R_in, R_st)
@@ -67,7 +90,7 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
     for w in warnings:
         logger.warning("large change: %s", w)
     last = result.history[-1] if result.history else {}
-    return {
+    report = {
         "colporf_version": __version__,
         "versions": {"python": sys.version.split()[0], "torch": torch.__version__, "pycolmap": pycolmap.__version__,
                      "numpy": np.__version__, "platform": platform.platform()},
@@ -81,7 +104,9 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
                     "mean_rotation_change_by_features_deg": float(rot_feat.mean()),
                     "max_rotation_change_deg": float(rot.max()),
                     "mean_centre_change": float(cen.mean()), "num_points3D": final.num_points3D(),
-                    "mean_reprojection_error_px": float(final.compute_mean_reprojection_error())},
+                    "mean_reprojection_error_px": float(final.compute_mean_reprojection_error()),
+                    "stages_kept": [k for k, v in stages.items() if k != "input" and v.get("kept")],
+                    "heldout_sampson_px": heldout, "cameras_regrouped": regrouped},
         "stages": stages,
         "feature_rounds": feat.log,
         "warnings": warnings,
@@ -93,6 +118,8 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
         "per_image": per_image,
         "loss_history": result.history,
     }
+    report["summary"]["line"] = summary_line(report["summary"])
+    return report
 
 
 def plot_report(report: dict, path) -> None:

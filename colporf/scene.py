@@ -132,7 +132,11 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
     camera_ids = sorted({rec.images[i].camera_id for i in image_ids})
     cidx = {c: k for k, c in enumerate(camera_ids)}
     cams = [rec.cameras[c] for c in camera_ids]
-    gidx = {c: g for g, grp in enumerate(groups) for c in grp.camera_ids}
+    # one intrinsics residual per group and orientation: a turned member's principal point moves
+    # along other axes, so turned members get their own residual (the feature stage shared them)
+    keys = {c: (g, grp.turns.get(c, 0)) for g, grp in enumerate(groups) for c in grp.camera_ids}
+    order = sorted(set(keys.values()))
+    gidx = {c: order.index(k) for c, k in keys.items()}
     dist_dim = max(len(c.extra_params_idxs()) for c in cams) if with_distortion else 0
     unproject = Unprojector(cams, dist_dim)
     f0, c0 = zip(*(pinhole_params(c) for c in cams))
@@ -181,7 +185,7 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         cam_index=torch.as_tensor([cidx[rec.images[i].camera_id] for i in image_ids]),
         camera_ids=camera_ids,
         group=torch.as_tensor([gidx[c] for c in camera_ids]),
-        group_free=[g.free for g in groups],
+        group_free=[groups[g].free for g, _ in order],
         f0=_f32(np.stack(f0)),
         c0=_f32(np.stack(c0)),
         side=_f32(np.array([min(c.width, c.height) for c in cams], np.float64)),

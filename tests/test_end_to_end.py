@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pycolmap
+import pytest
 
 from conftest import BUNDLED, run_cli, tree_hashes
 
@@ -65,10 +66,15 @@ def test_report_is_complete(default_refine: dict):
     held = joint["heldout"]
     assert held["pairs"] > 5 and held["matches"] > 500
     assert joint["decided_by"] == "heldout"
-    ev_in, ev_joint = report["stages"]["input"]["evidence"], joint["evidence"]
-    worse_than_input = ev_joint["mean_reprojection_error_px"] > ev_in["mean_reprojection_error_px"]
-    assert joint["kept"] or held["sampson_px"]["joint"] > held["sampson_px"]["start"] or worse_than_input
-    assert held["sampson_px"]["start"] < held["sampson_px"]["input"]  # the feature stage undid the perturbation
+    px = held["sampson_px"]
+    assert joint["kept"] or px["joint"] > px["start"] or px["joint"] > px["input"]
+    assert px["start"] < px["input"]  # the feature stage undid the perturbation
+    summary = report["summary"]
+    assert summary["stages_kept"][0] == "feature_stage" and summary["cameras_regrouped"] == []
+    out_px = summary["heldout_sampson_px"]
+    assert out_px["input"] == pytest.approx(px["input"]) and out_px["output"] < 0.8 * out_px["input"]
+    assert out_px["change_percent"] == pytest.approx(100 * (out_px["output"] / out_px["input"] - 1))
+    assert summary["line"] in default_refine["result"].output  # the run's last words
 
 
 def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):

@@ -11,7 +11,7 @@ import pytest
 
 from colporf import ColporfError, features
 
-from colporf.cameras import group_cameras, set_freedom
+from colporf.cameras import physical_groups, set_freedom
 from colporf.colmap_io import read_matches
 from colporf.config import FeatureConfig
 from colporf.features import bundle_adjust, dense_database, densify
@@ -49,7 +49,7 @@ def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_pat
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
     tri = triangulate(ws.rec, ws.database, ws.images, tmp_path / "tri", tmp_path / "log")
-    groups = group_cameras(tri, registered_ids(tri))
+    groups = physical_groups(tri, registered_ids(tri), {})
     obs = {i: im.num_points3D for i, im in tri.images.items()}
     set_freedom(groups, obs, "focal-pp", 3, 300, 3000)
     assert [g.free for g in groups] == ["focal-pp"]
@@ -65,7 +65,7 @@ def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_pat
     c_out = np.stack([out.images[i].projection_center() for i in ids])
     spread = np.linalg.norm(c_in - c_in.mean(0), axis=1).mean()
     assert np.linalg.norm(c_out - c_in, axis=1).max() < 0.01 * spread  # still the input's frame and scale
-    groups = group_cameras(tri, registered_ids(tri))
+    groups = physical_groups(tri, registered_ids(tri), {})
     set_freedom(groups, obs, "none", 3, 300, 3000)
     fixed = bundle_adjust(tri, groups, 1, tmp_path / "log")
     assert fixed.cameras[1].params.tolist() == cam_in.params.tolist()

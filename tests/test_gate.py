@@ -9,11 +9,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from colporf.cameras import physical_groups
 from colporf.colmap_io import read_matches, read_model
-from colporf.evaluate import perturb
-from colporf.evidence import evidence, heldout_distances, significantly_lower
-from colporf.refine import keypoint_gate
-from colporf.workspace import build_workspace, split_heldout
+from colporf.evaluate import evaluate, perturb
+from colporf.evidence import Evidence, evidence, heldout_distances, significantly_lower
+from colporf.features import FeatureResult, bundle_adjust
+from colporf.refine import choose_feature_stage, keypoint_gate
+from colporf.workspace import build_workspace, registered_ids, split_heldout, to_user_names
+from colporf.writer import triangulate
 
 from conftest import BUNDLED
 
@@ -66,6 +69,41 @@ def test_keypoint_gate_keeps_only_what_the_heldout_pairs_prefer(tmp_path: Path):
         assert ka["kept"] is expected and ka["decided_by"] == "heldout" and ka["keypoints_moved"] == 1
         held = ka["heldout"]["sampson_px"]
         assert (held["with"] < held["without"]) is expected
-    stages = {}  # the database's matches worse than with the input cameras: refused whatever the held-out pairs say
-    ev_worse = evidence(worse, ws, tmp_path / "log")
-    assert not keypoint_gate(ws, worse, ws.rec, ev_worse, ev, ev, stats, stages)
+    stages = {}  # a tenth of the database's observations lost: refused whatever the held-out pairs say
+    ev_lost = Evidence(ev.mean_reprojection_error_px, int(0.9 * ev.observations), ev.points)
+    assert not keypoint_gate(ws, worse, ws.rec, ev_lost, ev, ev, stats, stages)
+
+
+def test_heldout_pairs_refuse_a_stage_that_fits_its_own_matches_better_and_the_truth_worse(tmp_path: Path):
+    """Every third image's keypoints in the workspace database shifted by 1.5 px (what a biased
+    feature stage gives): a bundle adjustment of the poses on them fits those matches better than
+    the input does, and the truth worse. The old rule (lower is better on the database's matches)
+    would keep it; the held-out pairs, which hold the unshifted keypoints, refuse it."""
+    rec = read_model(BUNDLED / "sparse" / "0")
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
+    log, ids = tmp_path / "log", sorted(ws.names)
+    db = pycolmap.Database.open(str(ws.database))
+    try:
+        for i in ids[::3]:
+            kp = db.read_keypoints(i)
+            kp[:, 0] += 1.5
+            db.update_keypoints(i, kp.astype(np.float32))
+    finally:
+        db.close()
+    ev_in = evidence(ws.rec, ws, log)
+    tri = triangulate(ws.rec, ws.database, ws.images, tmp_path / "tri", log)
+    groups = physical_groups(tri, registered_ids(tri), {})  # intrinsics fixed: only the poses absorb the shift
+    biased = bundle_adjust(tri, groups, 1, log)
+    ev = evidence(biased, ws, log)
+    gt = read_model(BUNDLED / "gt")
+    err = {k: evaluate(to_user_names(r, ws.names), gt)["rotation_deg"]["mean"] for k, r in (("input", ws.rec),
+                                                                                          ("biased", biased))}
+    print(f"database matches {ev_in.mean_reprojection_error_px:.3f} -> {ev.mean_reprojection_error_px:.3f} px;"
+          f" rotation error {err['input']:.3f} -> {err['biased']:.3f} deg")
+    assert ev.not_worse_than(ev_in) and ev.sane(ev_in)  # fits its own matches better
+    assert err["biased"] > err["input"] + 0.05  # and the truth worse
+    stages = {"input": {"kept": True}}
+    chosen, _ = choose_feature_stage(ws, {"feature_stage": FeatureResult(biased, ws.database, groups)}, ev_in,
+                                     stages, log)
+    assert chosen == "input" and stages["feature_stage"]["kept"] is False
+    assert stages["feature_stage"]["heldout_px"] > stages["input"]["heldout_px"]

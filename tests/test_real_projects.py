@@ -1,6 +1,7 @@
-"""Projects as users bring them (issue 8): distorted per-image cameras, portrait and landscape
-cameras, names with sub-folders and spaces, databases laid out differently from the model, and
-memory that does not grow per pixel beyond the stored colour."""
+"""Projects as users bring them (issues 8, 18): distorted per-image cameras, portrait and landscape
+photos of one camera, per-image cameras over-fitted by SfM, names with sub-folders and spaces,
+databases laid out differently from the model, and memory that does not grow per pixel beyond
+the stored colour."""
 
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colporf.config import RefineConfig
+from colporf.cameras import turned
+from colporf.config import FeatureConfig, RefineConfig
 from colporf.evaluate import evaluate
-from colporf.evidence import OBSERVATION_NOISE
-from colporf.refine import load_scene
+from colporf.evidence import SANE_LOSS, evidence
+from colporf.features import adjust, densify
+from colporf.refine import choose_feature_stage, load_scene
+from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, copy_project, run_cli, tree_hashes
-from variants import DISTORTION, distorted, layouts, upscaled
+from variants import DISTORTION, TRUE, distorted, layouts, overfitted, upscaled
 
 ITERS = "60"  # the feature stage does most of the work; a short joint stage keeps the suite quick
 
@@ -45,12 +49,12 @@ def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict
 
 
 def never_worse(report: dict) -> None:
-    """The issue's rule, on the database's own matches: output error <= input's, observations >=
-    (up to the triangulator's noise)."""
+    """The output agrees with the held-out pairs' matches at least as well as the input, and keeps
+    the database's observations (the sanity bound)."""
+    held = report["summary"]["heldout_sampson_px"]
+    assert held["output"] <= held["input"]
     kept = [s["evidence"] for s in report["stages"].values() if s["kept"]]
-    first, last = kept[0], kept[-1]
-    assert last["mean_reprojection_error_px"] <= first["mean_reprojection_error_px"]
-    assert last["observations"] >= (1 - OBSERVATION_NOISE) * first["observations"]
+    assert kept[-1]["observations"] >= (1 - SANE_LOSS) * kept[0]["observations"]
 
 
 def test_a_stage_that_makes_things_worse_is_not_kept(tmp_path: Path):
@@ -86,8 +90,39 @@ def test_portrait_landscape_subfolders_spaces_and_a_foreign_database(tmp_path: P
     rec, report, err = refine(project, tmp_path)
     assert err["out"] < 0.2 * err["in"]
     never_worse(report)
-    assert report["summary"]["num_camera_groups"] == 2  # portrait and landscape
+    assert report["summary"]["num_camera_groups"] == 1  # portrait and landscape: one camera, half turned
+    assert [len(g["turned"]) for g in report["summary"]["cameras_regrouped"]] == [12]
+    landscape, portrait = (next(c for c in rec.cameras.values() if (c.width > c.height) == w) for w in (True, False))
+    assert np.abs(np.array(turned(landscape, 1).params) - portrait.params).max() < 1e-6  # consistent cameras
     assert any(" " in im.name and "/" in im.name for im in rec.images.values())
+
+
+def test_overfitted_cameras_per_image_are_refined_as_one_camera(tmp_path: Path):
+    """A camera per image, each off the truth by up to 8 % in focal length and 0.03 in distortion,
+    poses fitted to them (what a per-image SfM leaves): the photos say one camera, so the feature
+    stage refines one, recovers it, and the held-out pairs keep it over the cameras apart."""
+    project = overfitted(tmp_path / "project")
+    gt = pycolmap.Reconstruction(str(project / "gt"))
+    rec = pycolmap.Reconstruction(str(project / "sparse" / "0"))
+    ws = build_workspace(rec, project / "images", project / "database.db", tmp_path / "ws", holdout=0.1)
+    conf, log = FeatureConfig(), tmp_path / "log"
+    dense = densify(ws, conf, tmp_path / "dense.db", log, show_progress=False)
+    results = {shared: adjust(ws, dense, "all", conf, log, show_progress=False, shared=shared)
+               for shared in (True, False)}
+    err = {k: evaluate(to_user_names(r.rec, ws.names), gt)["rotation_deg"]["mean"] for k, r in results.items()}
+    cam = results[True].groups[0].camera
+    print(f"rotation error: input {evaluate(rec, gt)['rotation_deg']['mean']:.3f}, one camera {err[True]:.4f},"
+          f" cameras apart {err[False]:.4f} deg; camera {np.round(cam.params, 3)}")
+    assert len(results[True].groups) == 1 and cam.model_name == "SIMPLE_RADIAL"
+    assert abs(cam.params[0] / TRUE.params[0] - 1) < 0.005
+    assert np.abs(cam.params[1:3] - TRUE.params[2:4]).max() < 1.0
+    assert err[True] < 0.7 * err[False]
+    stages = {"input": {"kept": True}}
+    chosen, _ = choose_feature_stage(ws, {"feature_stage": results[True], "feature_stage_cameras_apart":
+                                          results[False]}, evidence(ws.rec, ws, log), stages, log)
+    assert chosen == "feature_stage"
+    assert stages["feature_stage"]["heldout_px"] < stages["feature_stage_cameras_apart"]["heldout_px"]
+    assert stages["feature_stage"]["groups"][0]["camera_ids"] == sorted(rec.cameras)
 
 
 def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):

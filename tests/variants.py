@@ -4,7 +4,9 @@
   camera per image (COLMAP's default), focal lengths scattered by SfM-like noise;
 - ``layouts``: half the images turned to portrait (a camera per image, both orientations),
   names in sub-folders with spaces and non-ASCII characters, and a database whose image,
-  camera, rig and frame ids, camera models and parameters all differ from the model's.
+  camera, rig and frame ids, camera models and parameters all differ from the model's;
+- ``overfitted``: a COLMAP camera per image whose intrinsics are off by a known amount (focal
+  length, distortion), with each pose fitted to its wrong camera, as a per-image SfM leaves them.
 
 Both keep the bundled database's keypoints (moved exactly like the pixels) and verified
 matches, and a ground truth (``gt/``) transformed the same way. Poses are perturbed like the
@@ -178,4 +180,40 @@ def upscaled(root: Path, factor: int) -> Path:
     write_db(root / "database.db", cameras, ids, kps, pairs)
     (root / "sparse" / "0").mkdir(parents=True)
     rec.write_binary(str(root / "sparse" / "0"))
+    return root
+
+
+OVERFIT_FOCAL, OVERFIT_K = 0.08, 0.03  # per-image focal length off by up to 8 %, radial k up to +-0.03
+
+
+def overfitted(root: Path, seed: int = 0) -> Path:
+    """The bundled SfM model with one SIMPLE_RADIAL camera per image, each off the true camera
+    by a known amount (focal length, principal point at the image centre, radial distortion),
+    and every pose fitted to its own wrong camera on the model's 2D-3D observations (robust
+    absolute pose): what a per-image SfM leaves (real capture tank: focal lengths 389-4897 px
+    for one camera). The images and the database's keypoints and matches are the bundled ones."""
+    rng = np.random.default_rng(seed)
+    src = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    kps, pairs = read_bundled_db()
+    shutil.copytree(BUNDLED / "images", root / "images")
+    rec, cameras, ids = pycolmap.Reconstruction(), {}, {}
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.random_seed = 0
+    for image in sorted(src.images.values(), key=lambda im: im.name):
+        cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=320, height=240, params=[
+            TRUE.params[0] * (1 + rng.uniform(-OVERFIT_FOCAL, OVERFIT_FOCAL)), 160.0, 120.0,
+            rng.uniform(-OVERFIT_K, OVERFIT_K)])
+        cam.camera_id = image.image_id
+        obs = [(p.xy, src.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+        uv, xyz = (np.array(v, dtype=np.float64) for v in zip(*obs))
+        pose = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, cam, opts)["cam_from_world"]
+        rec.add_camera_with_trivial_rig(cam)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=cam.camera_id,
+                                                        image_id=image.image_id), pose)
+        cameras[image.name], ids[image.name] = cam, image.image_id
+    write_db(root / "database.db", cameras, ids, kps, pairs)
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec.write_binary(str(root / "sparse" / "0"))
+    (root / "gt").mkdir()
+    pycolmap.Reconstruction(str(BUNDLED / "gt")).write_binary(str(root / "gt"))
     return root
