@@ -57,14 +57,15 @@ def score(rec: pycolmap.Reconstruction, ws, gt: pycolmap.Reconstruction | None) 
 
 
 def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, work: Path,
-              show_progress: bool) -> list[dict]:
+              show_progress: bool, holdout: float = 0.1) -> list[dict]:
     sparse, images_dir, database, gt_dir = paths(name, work)
     gt = read_model(gt_dir) if gt_dir is not None else None
     conf = confs["default"]()
     conf.intrinsics.mode = intrinsics
     conf.features.densify = tracks == "dense"
     conf.keypoints.adjust = False
-    root = work / f"{name}_{tracks}_{intrinsics}"
+    conf.holdout = holdout
+    root = work / (f"{name}_{tracks}_{intrinsics}" + (f"_holdout{holdout:g}" if holdout != 0.1 else ""))
     shutil.rmtree(root / "ws", ignore_errors=True)
     (root / "feature").mkdir(parents=True, exist_ok=True)  # the denser database stays: KA does not change it
     log = root / "colmap.log"
@@ -77,14 +78,15 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     feat, start, ev_start = cref.feature_stage(ws, conf, ev_in, stages, root / "feature", log, show_progress, images,
                                                ids)
     feature_s = time.perf_counter() - t0
-    shared = stages["feature_stage"].get("tracks_used", False)
-    base = heldout_distances({"input": ws.rec, "start": start}, ws.heldout)
+    layout = next(cref.CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
+    base = {k: v.mean() if len(v) else None for k, v in heldout_distances({"input": ws.rec, "start": start},
+                                                                          ws.heldout).items()}
     rows = [{"scene": name, "tracks": tracks, "variant": "input", "rotation_deg": score(ws.rec, ws, gt),
-             "heldout_px": float(base["input"].mean())},
+             "heldout_px": base["input"]},
             {"scene": name, "tracks": tracks, "variant": "no KA", "rotation_deg": score(start, ws, gt),
-             "heldout_px": float(base["start"].mean()), "seconds": feature_s,
+             "heldout_px": base["start"], "seconds": feature_s,
              "kept": {k: v["kept"] for k, v in stages.items()}}]
-    rows += [{"scene": name, "tracks": tracks, "variant": k.replace("feature_stage", "candidate").replace("_cameras", ""),
+    rows += [{"scene": name, "tracks": tracks, "variant": f"candidate {cref.CANDIDATES[k]}",
               "rotation_deg": None, "heldout_px": v["heldout_px"], "kept": v["kept"]}
              for k, v in stages.items() if k.startswith("feature_stage")]
     for descriptor in descriptors:
@@ -92,7 +94,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
         for leftover in ("database_ka.db", "keypoints.json"):
             (root / "feature" / leftover).unlink(missing_ok=True)
         t = time.perf_counter()
-        ka, stats = cref.adjusted_features(ws, conf, feat, start, shared, root / "feature", log, show_progress, images,
+        ka, stats = cref.adjusted_features(ws, conf, feat, start, layout, root / "feature", log, show_progress, images,
                                            ids)
         seconds = time.perf_counter() - t
         st: dict = {}
@@ -120,9 +122,11 @@ def fmt(v: float | None, spec: str) -> str:
 @click.option("--intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="all", show_default=True,
               help="What the bundle adjustments may refine (colporf's --refine-intrinsics).")
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-keypoints"), show_default=True)
+@click.option("--holdout", default=0.1, show_default=True,
+              help="Share of the verified pairs held out (0: every pair fitted; the gates then use the database).")
 @click.option("--quick", is_flag=True, help="The bundled scene, ncc only.")
 @click.option("--json-out", type=click.Path(path_type=Path))
-def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: Path, quick: bool,
+def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: Path, holdout: float, quick: bool,
          json_out: Path | None) -> None:
     from colporf.cli import setup_logging
 
@@ -132,7 +136,8 @@ def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: 
     rows = []
     for scene in scenes.split(","):
         for tracks in tracks_arg.split(","):
-            rows += run_scene(scene, tracks, descriptors.split(","), intrinsics, work, show_progress=False)
+            rows += run_scene(scene, tracks, descriptors.split(","), intrinsics, work, show_progress=False,
+                              holdout=holdout)
             r0 = rows[-1]
             print(f"# {scene} ({tracks} tracks) done, peak RSS {r0['peak_rss_gib']:.2f} GiB", flush=True)
     print(f"{'scene':8} {'tracks':6} {'variant':16} {'rot deg':>8} {'held-out px':>11} {'s':>7} {'KA s':>6}"

@@ -3,12 +3,15 @@
 
     python benchmarks/real.py                      # tank (as-built database) and mouse
     python benchmarks/real.py --captures tank --set render.rays=256
+    python benchmarks/real.py --quick                # the bundled scene, 20 iterations (the suite runs it)
 
 Each capture runs as its own process (`colporf refine`, defaults), timed, with its peak RSS read
-from the kernel (getrusage of the child). The table comes from each run's report.json: per stage
-(input, feature stage, joint stage) the database's own verified matches triangulated with that
-stage's cameras (mean reprojection error, observations) and whether the stage was kept, and the
-per-image change. No ground truth exists for these captures: these are the GT-free figures.
+from the kernel (getrusage of the child). The tables come from each run's report.json: its summary
+(stages kept, the held-out pairs' mean Sampson distance of input and output, the rotation change,
+the cameras regrouped), then per stage the held-out figure that decided it, the database's own
+verified matches triangulated with its cameras (mean reprojection error, observations: the sanity
+bound) and whether it was kept. No ground truth exists for these captures: these are the GT-free
+figures.
 """
 
 from __future__ import annotations
@@ -23,10 +26,12 @@ from timing import timed
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
-CAPTURES = {  # name -> (model, images, database)
+BUNDLED = ROOT / "examples" / "scene"
+CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute)
     "tank": ("tank/sparse/0", "tank/images", "tank/database_asbuilt.db"),  # ids differ from the model's
     "tank-matched": ("tank/sparse/0", "tank/images", "tank/database.db"),
     "mouse": ("mouse/sparse/0", "mouse/images", "mouse/database.db"),  # COLMAP 3.8 schema
+    "bundled": (BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),  # for --quick
 }
 
 
@@ -52,8 +57,11 @@ def run(name: str, out_root: Path, extra: list[str]) -> dict:
 @click.option("--captures", default="tank,mouse", show_default=True)
 @click.option("--out", "out_root", type=click.Path(path_type=Path), default=ROOT / "runs" / "real", show_default=True)
 @click.option("--set", "overrides", multiple=True)
-def main(captures: str, out_root: Path, overrides: tuple[str, ...]) -> None:
-    if not REAL.is_dir():
+@click.option("--quick", is_flag=True, help="The bundled scene with 20 iterations: the tables' code, in seconds.")
+def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool) -> None:
+    if quick:
+        captures, overrides = "bundled", (*overrides, "iters=20")
+    elif not REAL.is_dir():
         raise SystemExit(f"no real captures at {REAL}")
     extra = [a for o in overrides for a in ("--set", o)]
     rows = []
@@ -62,21 +70,35 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...]) -> None:
         row = run(name, out_root, extra)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "stages"}, indent=1), flush=True)
-    print("\n| capture | exit | wall | peak RSS | stage | reproj px | observations | kept | rot change mean / max deg |")
+    print("\n| capture | exit | wall | peak RSS | held-out px in -> out | change | rot change mean / max deg |"
+          " stages kept | cameras regrouped |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if r["exit"] != 0:
             print(f"| {r['capture']} | {r['exit']} | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | failed: "
                   f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | |")
             continue
-        rc = r["rotation_change_deg"]
-        for k, (stage, s) in enumerate(r["stages"].items()):
-            e = s["evidence"]
-            head = (f"| {r['capture']} | 0 | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB" if k == 0
-                    else "| | | |")
-            tail = f"{rc['mean']:.3f} / {rc['max']:.3f}" if k == 0 else ""
-            print(f"{head} | {stage} | {e['mean_reprojection_error_px']:.4f} | {e['observations']} | "
-                  f"{'yes' if s['kept'] else 'no'} | {tail} |")
+        s, rc = r["summary"], r["rotation_change_deg"]
+        held = s["heldout_sampson_px"]
+        groups = ", ".join(f"{len(g['camera_ids'])} as one ({len(g['turned'])} turned)"
+                           for g in s["cameras_regrouped"]) or "-"
+        print(f"| {r['capture']} | 0 | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | {held['input']:.4f} ->"
+              f" {held['output']:.4f} | {held['change_percent']:+.1f} % | {rc['mean']:.3f} / {rc['max']:.3f} |"
+              f" {', '.join(s['stages_kept']) or 'none'} | {groups} |")
+    print("\n| capture | stage | held-out px | reproj px | observations | kept |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        for k, (stage, st) in enumerate(r.get("stages", {}).items()):
+            e = st["evidence"]
+            held = st.get("heldout_px")
+            if held is None and "heldout" in st:  # keypoint adjustment and joint stage: their own figures
+                px = st["heldout"]["sampson_px"]
+                held = px.get("with", px.get("joint"))
+            print(f"| {r['capture'] if k == 0 else ''} | {stage} | {'-' if held is None else f'{held:.4f}'} |"
+                  f" {e['mean_reprojection_error_px']:.4f} | {e['observations']} | {'yes' if st['kept'] else 'no'} |")
+    for r in rows:
+        if r["exit"] == 0:
+            print(f"{r['capture']}: {r['summary']['line']}")
     (out_root / "real.json").write_text(json.dumps(rows, indent=1))
 
 

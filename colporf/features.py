@@ -202,13 +202,17 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     return out
 
 
-def camera_groups(ws: Workspace, rec: pycolmap.Reconstruction, shared: bool) -> list[CameraGroup]:
-    """The physical cameras the photos say took ``rec``'s images (:func:`physical_groups`, EXIF
-    read from the workspace's links to them), or with ``shared`` false every camera alone."""
+LAYOUTS = ("physical", "apart", "own")  # how COLMAP's cameras become the groups a bundle adjustment refines
+
+
+def camera_groups(ws: Workspace, rec: pycolmap.Reconstruction, layout: str) -> list[CameraGroup]:
+    """The physical cameras the photos say took ``rec``'s images (``physical``:
+    :func:`physical_groups`, EXIF read from the workspace's links to them), or every COLMAP camera
+    alone (``apart``, and ``own``, which lets each refine its intrinsics from its own images)."""
     ids = registered_ids(rec)
-    if not shared:
-        return apart_groups(rec, ids)
-    return physical_groups(rec, ids, {i: photo_tags(ws.images / rec.images[i].name) for i in ids})
+    if layout == "physical":
+        return physical_groups(rec, ids, {i: photo_tags(ws.images / rec.images[i].name) for i in ids})
+    return apart_groups(rec, ids)
 
 
 def observations(rec: pycolmap.Reconstruction) -> int:
@@ -216,23 +220,25 @@ def observations(rec: pycolmap.Reconstruction) -> int:
 
 
 def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
-           shared: bool = True, start: pycolmap.Reconstruction | None = None) -> FeatureResult:
+           layout: str = "physical", start: pycolmap.Reconstruction | None = None) -> FeatureResult:
     """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
     alternate while the tracks keep growing: from poses a degree or more off the first
     triangulation keeps few, mostly two-view tracks (DTU scan65 from its 1.8 deg linear-init
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
-    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``shared`` refines
-    the photos' physical cameras (:func:`camera_groups`) as one each, with every image whose
-    camera changes posed again first (:func:`colporf.cameras.onto_groups`); without it every
-    COLMAP camera stands alone.
+    with better poses recovers more (30k, then 45k observations: 0.39 deg). ``layout`` (see
+    :func:`camera_groups`) ``physical`` refines the photos' physical cameras as one each, with
+    every image whose camera changes posed again first (:func:`colporf.cameras.onto_groups`);
+    ``apart`` every COLMAP camera alone, ``own`` likewise but a camera seen in a single image may
+    refine its intrinsics too (``conf.min_images`` 1: phone photos whose crop or focus differs per
+    image).
     ``start`` (workspace names, the input's layout) replaces the input poses and cameras as the
     starting point: a second pass on adjusted keypoints continues from the first pass's result.
     """
     rec = ws.rec if start is None else start
-    groups = camera_groups(ws, rec, shared)
-    freedom = (mode, conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
+    groups = camera_groups(ws, rec, layout)
+    freedom = (mode, 1 if layout == "own" else conf.min_images, conf.min_obs_focal, conf.min_obs_distortion)
     set_freedom(groups, image_observations(rec), *freedom)  # the input's tracks, until the stage has its own
     if not (conf.densify or conf.bundle_adjust):
         return FeatureResult(rec, database, groups)

@@ -63,24 +63,36 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
     return kept
 
 
+CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
+              "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
+
+
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
                   show_progress: bool, images: ImageStore,
                   image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment: (result, the model the joint stage starts from, its
-    evidence). Candidates: the photos' physical cameras each refined as one, and, where that
-    grouped any cameras, every COLMAP camera on its own; the held-out pairs choose among them and
-    the input (:func:`choose_feature_stage`). Then keypoint adjustment (:func:`keypoint_stage`).
-    The denser database grows in ``folder`` (an interrupted run continues it)."""
-    f = conf.features
+    evidence). Candidates (:data:`CANDIDATES`): the photos' physical cameras each refined as one;
+    where that grouped any cameras, every COLMAP camera on its own; and, where some camera is
+    seen in too few images to refine its intrinsics with the evidence rule, every camera on its
+    own with its own intrinsics freed (if that frees anything). The held-out pairs choose among
+    them and the input (:func:`choose_feature_stage`). Then keypoint adjustment
+    (:func:`keypoint_stage`). The denser database grows in ``folder`` (an interrupted run
+    continues it)."""
+    f, mode = conf.features, conf.intrinsics.mode
     dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
-    physical = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress)
+    physical = adjust(ws, dense, mode, f, log, show_progress)
     if not f.bundle_adjust:
         return physical, physical.rec, ev_in
     candidates = {"feature_stage": physical}
     if any(len(g.camera_ids) > 1 for g in physical.groups):
         logger.info("feature stage again with every COLMAP camera on its own")
-        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, conf.intrinsics.mode, f, log, show_progress,
-                                                           shared=False)
+        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, mode, f, log, show_progress, layout="apart")
+    apart = candidates.get("feature_stage_cameras_apart", physical)
+    if mode != "none" and any(len(g.image_ids) < f.min_images for g in apart.groups):
+        logger.info("feature stage again with every COLMAP camera on its own, refining its own intrinsics")
+        own = adjust(ws, dense, mode, f, log, show_progress, layout="own")
+        if [g.free for g in own.groups] != [g.free for g in apart.groups]:
+            candidates["feature_stage_own_intrinsics"] = own
     name, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
     # the input kept: keypoint adjustment still works on the candidate the held-out pairs rank first
     pick = name if name != "input" else min(candidates, key=lambda k: stages[k]["heldout_px"] or 0.0)
@@ -89,22 +101,26 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
     if not conf.keypoints.adjust:
         return feat, start, ev_start
-    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, pick == "feature_stage", stages, folder, log,
+    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages, folder, log,
                           show_progress, images, image_ids)
 
 
 def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev_in: Evidence, stages: dict,
                          log: Path) -> tuple[str, dict[str, Evidence]]:
     """The candidate whose cameras the held-out pairs' matches agree with best, if significantly
-    better than the input's (else "input"); candidates that fail the database's sanity bound
+    better than the input's (else "input"). Candidates come in order of freedom (shared cameras
+    first): a later one replaces an earlier only if significantly better, so a tie keeps the
+    camera model with fewer parameters. Candidates that fail the database's sanity bound
     (:meth:`Evidence.sane`) are out. Without held-out pairs, the first candidate not worse than
     the input on the database's matches. Each candidate's figures go into ``stages``."""
     evs = {k: evidence(c.rec, ws, log) for k, c in candidates.items()}
     d = heldout_distances({"input": ws.rec, **{k: c.rec for k, c in candidates.items()}}, ws.heldout)
     judged = len(d["input"]) >= 2
     if judged:
-        sane = [k for k in candidates if evs[k].sane(ev_in)]
-        best = min(sane, key=lambda k: d[k].mean(), default=None)
+        best = None
+        for k in (k for k in candidates if evs[k].sane(ev_in)):
+            if best is None or significantly_lower(d[k], d[best]):
+                best = k
         chosen = best if best is not None and significantly_lower(d[best], d["input"]) else "input"
     else:
         chosen = next((k for k in candidates if evs[k].not_worse_than(ev_in)), "input")
@@ -116,24 +132,24 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
                      "sane": evs[k].sane(ev_in), "groups": [g.describe() for g in c.groups]}
     (logger.info if chosen != "input" else logger.warning)(
         "feature stage: %s kept; held-out Sampson %s px (input %s)", chosen.replace("_", " "),
-        ", ".join(f"{k.replace('feature_stage', '').strip('_') or 'cameras shared'} {stages[k]['heldout_px']:.4f}"
+        ", ".join(f"{CANDIDATES[k]} {stages[k]['heldout_px']:.4f}"
                   if judged else k for k in candidates), f"{stages['input']['heldout_px']:.4f}" if judged else "-")
     return chosen, evs
 
 
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
-                   ev_start: Evidence, ev_in: Evidence, shared: bool, stages: dict, folder: Path, log: Path,
+                   ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
                    show_progress: bool, images: ImageStore,
                    image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
-    ka, stats = adjusted_features(ws, conf, feat, start, shared, folder, log, show_progress, images, image_ids)
+    ka, stats = adjusted_features(ws, conf, feat, start, layout, folder, log, show_progress, images, image_ids)
     ev = evidence(ka.rec, ws, log)
     kept = keypoint_gate(ws, start, ka.rec, ev, ev_start, ev_in, stats, stages)
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
-                      shared: bool, folder: Path, log: Path, show_progress: bool, images: ImageStore,
+                      layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                       image_ids: list[int]) -> tuple[FeatureResult, dict]:
     """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
     bundle adjustment again on them, continuing from ``start``; KA's figures."""
@@ -147,7 +163,7 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
                                            conf.keypoints, show_progress)
         atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
         write_adjusted(feat.database, adjusted_db, adjusted)
-    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, shared=shared,
+    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
                   start=start), stats
 
 
@@ -291,7 +307,7 @@ def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, w
     ids = sorted(ws.names, key=ws.names.get)
     images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress=False)
     f = conf.features
-    groups = camera_groups(ws, ws.rec, shared=True)
+    groups = camera_groups(ws, ws.rec, "physical")
     set_freedom(groups, image_observations(ws.rec), conf.intrinsics.mode, f.min_images, f.min_obs_focal,
                 f.min_obs_distortion)
     return build_scene(ws.rec, ids, [ws.names[i] for i in ids], images, read_matches(ws.database, ids), groups,

@@ -46,6 +46,7 @@ def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, 
 
 STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
                "feature_stage_cameras_apart": "feature stage (cameras apart)",
+               "feature_stage_own_intrinsics": "feature stage (cameras apart, own intrinsics)",
                "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage"}
 
 

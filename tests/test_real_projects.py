@@ -6,6 +6,8 @@ the stored colour."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -107,8 +109,8 @@ def test_overfitted_cameras_per_image_are_refined_as_one_camera(tmp_path: Path):
     ws = build_workspace(rec, project / "images", project / "database.db", tmp_path / "ws", holdout=0.1)
     conf, log = FeatureConfig(), tmp_path / "log"
     dense = densify(ws, conf, tmp_path / "dense.db", log, show_progress=False)
-    results = {shared: adjust(ws, dense, "all", conf, log, show_progress=False, shared=shared)
-               for shared in (True, False)}
+    results = {shared: adjust(ws, dense, "all", conf, log, show_progress=False,
+                              layout="physical" if shared else "apart") for shared in (True, False)}
     err = {k: evaluate(to_user_names(r.rec, ws.names), gt)["rotation_deg"]["mean"] for k, r in results.items()}
     cam = results[True].groups[0].camera
     print(f"rotation error: input {evaluate(rec, gt)['rotation_deg']['mean']:.3f}, one camera {err[True]:.4f},"
@@ -146,3 +148,15 @@ def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):
                         big_project / "database.db", tmp_path / "ws3", conf)
     assert len(capped.rgb) == 4 * px_small
     assert float(capped.pix_scale.max()) == float(capped.pix_scale.min()) == factor / 2
+
+
+def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
+    """benchmarks/real.py --quick (the bundled scene through the same code as tank and mouse) runs
+    and prints the summary table and line, so the real-capture benchmark cannot rot."""
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "real.py"), "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, cwd=root / "benchmarks")
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = json.loads((tmp_path / "real.json").read_text())
+    assert rows[0]["exit"] == 0 and rows[0]["summary"]["heldout_sampson_px"]["output"] is not None
+    assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
