@@ -97,6 +97,22 @@ def turned(cam: pycolmap.Camera, turn: int) -> pycolmap.Camera:
     return out
 
 
+def distortion_turn(cam: pycolmap.Camera, turn: int, dim: int) -> np.ndarray:
+    """[dim x dim]: a change of the group's distortion parameters (``cam``'s extra parameters,
+    zero-padded to ``dim``) as the member turned by ``turn`` sees it (:func:`turned`, linear)."""
+    names = cam.params_info.replace(" ", "").split(",")
+    extra = [names[i] for i in cam.extra_params_idxs()][:dim]
+    out = np.eye(dim)
+    if turn == 0:
+        return out
+    for row, name in enumerate(extra):
+        if name not in RADIAL and name in TURNS[turn]:
+            other, sign, _ = TURNS[turn][name]
+            out[row] = 0.0
+            out[row, extra.index(other)] = sign
+    return out
+
+
 def turn_rotation(turn: int) -> np.ndarray:
     """The camera axes of a turned image from the group's: x_turned = R x_group."""
     c, s = np.cos(turn * np.pi / 2), np.sin(turn * np.pi / 2)

@@ -80,15 +80,16 @@ def _sampson_px(rec: pycolmap.Reconstruction, pair: HeldOutPair) -> tuple[np.nda
 
 def heldout_distances(recs: dict[str, pycolmap.Reconstruction],
                       heldout: list[HeldOutPair]) -> dict[str, np.ndarray]:
-    """Capped Sampson distances (px) of the held-out matches under each model in ``recs``, on the
-    matches that every model unprojects (all candidates are scored on the same matches, in the
-    same order, so they can be compared match by match)."""
+    """Capped Sampson distances (px) of the held-out matches under each model in ``recs``, every
+    match in the same order for every model (so they can be compared match by match). A match a
+    model's cameras cannot unproject (a distortion that folds over there) scores the cap for that
+    model: dropping it would let a camera model that cannot explain the hard matches be judged on
+    the easy ones only."""
     per_model: dict[str, list[np.ndarray]] = {k: [] for k in recs}
     for pair in heldout:
-        dists = {k: _sampson_px(rec, pair) for k, rec in recs.items()}
-        ok = np.logical_and.reduce([v[1] for v in dists.values()])
-        for k, (d, _) in dists.items():
-            per_model[k].append(np.minimum(d[ok], HELDOUT_CAP))
+        for k, rec in recs.items():
+            d, ok = _sampson_px(rec, pair)
+            per_model[k].append(np.where(ok, np.minimum(d, HELDOUT_CAP), HELDOUT_CAP))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in per_model.items()}
 
 

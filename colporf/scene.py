@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from . import ColporfError, logger
-from .cameras import CameraGroup
+from .cameras import CameraGroup, distortion_turn, turn_rotation
 from .colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
 
 
@@ -61,7 +61,8 @@ class Scene:
     """Tensors for training. Images are ordered by name; index i is the frame index of PoRF.
 
     Cameras (index c) are the COLMAP cameras of the registered images; ``group`` [C] maps
-    them to the physical camera whose intrinsics residual they share. Pixels are uint8 and
+    them to the physical camera whose intrinsics residual they share (turned members through
+    ``focal_swap``, ``pp_turn`` and ``dist_turn``, so they stay the group's camera turned). Pixels are uint8 and
     unprojected when sampled (``unproject``, on the CPU); matched keypoints are unprojected
     once. Matches index the flat keypoint table: ``match_a``/``match_b`` [M], grouped by pair
     (``pair_i``/``pair_j`` image indices, ``pair_offset``/``pair_count``).
@@ -76,6 +77,9 @@ class Scene:
     camera_ids: list[int]  # [C]
     group: Tensor  # [C] physical-camera index
     group_free: list[str]  # [G] none | focal-pp | all
+    focal_swap: Tensor  # [C] bool: a turned member, whose (fx, fy) are the group's (fy, fx)
+    pp_turn: Tensor  # [C x 2 x 2] the group's principal-point residual as the member sees it
+    dist_turn: Tensor  # [C x D x D] likewise for the distortion residual (tangential terms rotate)
     f0: Tensor  # [C x 2]
     c0: Tensor  # [C x 2]
     side: Tensor  # [C] shorter image side (px)
@@ -132,11 +136,8 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
     camera_ids = sorted({rec.images[i].camera_id for i in image_ids})
     cidx = {c: k for k, c in enumerate(camera_ids)}
     cams = [rec.cameras[c] for c in camera_ids]
-    # one intrinsics residual per group and orientation: a turned member's principal point moves
-    # along other axes, so turned members get their own residual (the feature stage shared them)
-    keys = {c: (g, grp.turns.get(c, 0)) for g, grp in enumerate(groups) for c in grp.camera_ids}
-    order = sorted(set(keys.values()))
-    gidx = {c: order.index(k) for c, k in keys.items()}
+    gidx = {c: g for g, grp in enumerate(groups) for c in grp.camera_ids}
+    turns = {c: grp.turns.get(c, 0) for grp in groups for c in grp.camera_ids}
     dist_dim = max(len(c.extra_params_idxs()) for c in cams) if with_distortion else 0
     unproject = Unprojector(cams, dist_dim)
     f0, c0 = zip(*(pinhole_params(c) for c in cams))
@@ -185,7 +186,10 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         cam_index=torch.as_tensor([cidx[rec.images[i].camera_id] for i in image_ids]),
         camera_ids=camera_ids,
         group=torch.as_tensor([gidx[c] for c in camera_ids]),
-        group_free=[groups[g].free for g, _ in order],
+        group_free=[g.free for g in groups],
+        focal_swap=torch.as_tensor([turns.get(c, 0) != 0 for c in camera_ids]),
+        pp_turn=_f32(np.stack([turn_rotation(turns.get(c, 0))[:2, :2] for c in camera_ids])),
+        dist_turn=_f32(np.stack([distortion_turn(cam, turns.get(c, 0), dist_dim) for c, cam in zip(camera_ids, cams)])),
         f0=_f32(np.stack(f0)),
         c0=_f32(np.stack(c0)),
         side=_f32(np.array([min(c.width, c.height) for c in cams], np.float64)),

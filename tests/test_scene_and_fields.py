@@ -1,14 +1,18 @@
 """Normalisation, the pose residual field at init, and the intrinsics bound."""
 
+from types import SimpleNamespace
+
 import numpy as np
+import pycolmap
 import torch
 
+from colporf.cameras import distortion_turn, turn_rotation, turned
+from colporf.colmap_io import pinhole_params
 from colporf.config import IntrinsicsConfig, PoseConfig
 from colporf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
 from colporf.geometry import so3_exp
-from types import SimpleNamespace
-
 from colporf.scene import fit_normalisation
+from colporf.writer import refined_camera
 
 
 def test_normalisation_inverse_is_identity_and_robust_to_outliers():
@@ -52,7 +56,8 @@ def cameras(shared: bool = True, free: tuple[str, ...] = ("all",), n: int = 1) -
     return SimpleNamespace(group=torch.arange(n) % len(free), group_free=list(free),
                            f0=torch.tensor([[300.0, 300.0]]).repeat(n, 1), c0=torch.tensor([[160.0, 120.0]]).repeat(n, 1),
                            side=torch.full((n,), 240.0), shared_focal=torch.full((n,), shared),
-                           n_dist=torch.full((n,), 1), dist_dim=1)
+                           n_dist=torch.full((n,), 1), dist_dim=1, focal_swap=torch.zeros(n, dtype=torch.bool),
+                           pp_turn=torch.eye(2).repeat(n, 1, 1), dist_turn=torch.eye(1).repeat(n, 1, 1))
 
 
 def test_intrinsics_residual_cannot_run_away():
@@ -89,3 +94,29 @@ def test_intrinsics_move_per_physical_camera_and_only_where_freed():
     assert float(f[0, 0].detach()) > 300 and float(dk[0, 0].detach()) > 0
     assert torch.equal(f[1], torch.tensor([300.0, 300.0])) and torch.equal(c[1], torch.tensor([160.0, 120.0]))
     assert float(dk[1, 0].detach()) == 0
+
+
+def test_a_turned_member_stays_its_group_camera_turned():
+    """An OPENCV camera and its portrait twin (turned clockwise) in one group: whatever the
+    residual, the refined twin is the refined camera turned (focal lengths swapped, principal
+    point and tangential terms rotated), so the written cameras stay consistent."""
+    native = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[300, 290, 161, 119, -0.1, 0.01, 0.002, -0.001])
+    cams = [native, turned(native, 1)]
+    pinhole = [pinhole_params(c) for c in cams]
+    scene = SimpleNamespace(group=torch.zeros(2, dtype=torch.long), group_free=["all"],
+                            f0=torch.tensor(np.stack([p[0] for p in pinhole]), dtype=torch.float32),
+                            c0=torch.tensor(np.stack([p[1] for p in pinhole]), dtype=torch.float32),
+                            side=torch.full((2,), 240.0), shared_focal=torch.zeros(2, dtype=torch.bool),
+                            n_dist=torch.full((2,), 4), dist_dim=4, focal_swap=torch.tensor([False, True]),
+                            pp_turn=torch.tensor(np.stack([turn_rotation(t)[:2, :2] for t in (0, 1)]), dtype=torch.float32),
+                            dist_turn=torch.tensor(np.stack([distortion_turn(c, t, 4) for c, t in zip(cams, (0, 1))]),
+                                                   dtype=torch.float32))
+    model = IntrinsicsResidual(scene, IntrinsicsConfig())
+    with torch.no_grad():
+        model.focal.copy_(torch.tensor([[0.5, -0.3]]))
+        model.pp.copy_(torch.tensor([[0.4, -0.7]]))
+        model.dist.copy_(torch.tensor([[0.3, -0.2, 0.5, -0.6]]))
+    f, c, dk = (t.detach().double().numpy() for t in model())
+    refined = [refined_camera(cam, f[k], c[k], dk[k]) for k, cam in enumerate(cams)]
+    assert np.abs(np.array(refined[0].params) - native.params).max() > 1e-3  # it did move
+    assert np.abs(np.array(turned(refined[0], 1).params) - refined[1].params).max() < 1e-4

@@ -80,7 +80,8 @@ def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResi
 
 class IntrinsicsResidual(nn.Module):
     """A bounded residual per physical camera (``scene.group``) on focal length(s), principal
-    point and distortion, applied to each COLMAP camera of the group.
+    point and distortion, applied to each COLMAP camera of the group (to a turned member turned:
+    fx and fy swapped, the principal point's and tangential terms' changes rotated).
 
     f = f0 * exp(max_focal * tanh(a)), c = c0 + max_pp * min(W, H) * tanh(b),
     dk = max_dist * tanh(k). Only what the group's ``free`` allows moves (the others are
@@ -106,6 +107,9 @@ class IntrinsicsResidual(nn.Module):
         self.register_buffer("free_fp", free_fp)
         self.register_buffer("dist_mask", dist_mask)
         self.register_buffer("shared", scene.shared_focal.clone())
+        self.register_buffer("focal_swap", scene.focal_swap.clone())
+        self.register_buffer("pp_turn", scene.pp_turn.clone())
+        self.register_buffer("dist_turn", scene.dist_turn.clone())
         self.register_buffer("f0", scene.f0.clone())
         self.register_buffer("c0", scene.c0.clone())
         self.register_buffer("side", scene.side.clone())
@@ -116,10 +120,12 @@ class IntrinsicsResidual(nn.Module):
         g = self.group
         a = self.focal[g] * self.free_fp[g, None]
         a = torch.where(self.shared[:, None], a.mean(1, keepdim=True).expand(-1, 2), a)
+        a = torch.where(self.focal_swap[:, None], a.flip(1), a)
         f = self.f0 * torch.exp(self.conf.max_focal * torch.tanh(a))
-        c = self.c0 + self.conf.max_pp * self.side[:, None] * torch.tanh(self.pp[g] * self.free_fp[g, None])
+        dc = self.conf.max_pp * self.side[:, None] * torch.tanh(self.pp[g] * self.free_fp[g, None])
+        c = self.c0 + torch.einsum("cij,cj->ci", self.pp_turn, dc)
         dk = self.conf.max_dist * torch.tanh(self.dist[g]) * self.dist_mask[g]
-        return f, c, dk
+        return f, c, torch.einsum("cij,cj->ci", self.dist_turn, dk)
 
     def prior(self) -> Tensor:
         return self.conf.prior * (self.focal.square().sum() + self.pp.square().sum() + self.dist.square().sum())
