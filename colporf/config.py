@@ -58,6 +58,8 @@ class FeatureConfig:
     bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
     max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA
+    refit: bool = True  # once every stage is decided, fit the chosen feature stage again with the held-out
+    # pairs' matches too (DTU scan65: 0.173 -> 0.162 deg with every pair fitted)
 
 
 @dataclass

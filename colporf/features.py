@@ -99,9 +99,6 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
     logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
                 conf.max_image_size, len(pairs))
-    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
-    match.use_gpu, match.num_threads = False, conf.threads
-    verify.ransac.random_seed = 0
     names = [ws.rec.images[i].name for i in todo_images]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
@@ -109,17 +106,9 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
             with native_stderr_to(log):
                 pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
                                           extraction_options=extract, device=pycolmap.Device.cpu)
-        for k in tqdm(range(0, len(todo_pairs), conf.chunk_pairs), desc="matching (verified pairs)", unit="chunk",
-                      disable=not show_progress, dynamic_ncols=True):
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(ws.root / "pairs.txt")
-            (ws.root / "pairs.txt").write_text("".join(
-                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in todo_pairs[k:k + conf.chunk_pairs]))
-            with native_stderr_to(log):
-                pycolmap.match_image_pairs(dense, matching_options=match, pairing_options=pairing,
-                                           verification_options=verify, device=pycolmap.Device.cpu)
     except Exception as e:
-        raise ColporfError(f"denser feature extraction/matching failed: {e} (see {log.name})") from None
+        raise ColporfError(f"denser feature extraction failed: {e} (see {log.name})") from None
+    match_pairs(ws, dense, todo_pairs, conf, log, show_progress)
     db = pycolmap.Database.open(str(dense))
     try:
         n_kp = sum(db.num_keypoints_for_image(i) for i in ws.names if db.exists_keypoints(i))
@@ -129,6 +118,40 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     logger.info("denser SIFT: %d keypoints in %d images, %d of %d pairs verified", n_kp, len(ws.names), n_pairs,
                 len(pairs))
     return dense
+
+
+def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
+                show_progress: bool, desc: str = "matching (verified pairs)") -> None:
+    """Match and verify ``pairs`` in ``database`` (its keypoints and descriptors), in chunks with a
+    progress bar."""
+    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    match.use_gpu, match.num_threads = False, conf.threads
+    verify.ransac.random_seed = 0
+    try:
+        for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc=desc, unit="chunk", disable=not show_progress,
+                      dynamic_ncols=True):
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(ws.root / "pairs.txt")
+            (ws.root / "pairs.txt").write_text("".join(
+                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
+            with native_stderr_to(log):
+                pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
+                                           verification_options=verify, device=pycolmap.Device.cpu)
+    except Exception as e:
+        raise ColporfError(f"feature matching failed: {e} (see {log.name})") from None
+
+
+def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureConfig, log: Path,
+                       show_progress: bool) -> Path:
+    """``out``: a copy of the feature stage's ``database`` (denser or adjusted keypoints, with their
+    descriptors) in which the held-out pairs are matched and verified too, for the refit on all
+    pairs once every stage is decided. Redone whole if an interrupted run left one."""
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.copyfile(database, tmp)
+    match_pairs(ws, tmp, [(p.image_id1, p.image_id2) for p in ws.heldout], conf, log, show_progress,
+                desc="matching (held-out pairs)")
+    os.replace(tmp, out)
+    return out
 
 
 def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int) -> None:

@@ -1,10 +1,10 @@
 """colporf refine: a COLMAP project in, a refined COLMAP model (and report.json) out.
 
 Stages: check everything (model, database, images) and build the private workspace; feature
-stage (denser SIFT + bundle adjustment, then keypoint adjustment and the bundle adjustment again);
-joint PoRF optimisation; re-triangulation. After each
-stage the user's own verified matches are triangulated with its cameras (:mod:`colporf.evidence`);
-a stage that makes their reprojection error higher or loses observations is not kept.
+stage (denser SIFT + bundle adjustment, candidates per camera layout, then keypoint adjustment and
+the bundle adjustment again); joint PoRF optimisation; re-triangulation. Every stage is decided on
+the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
+matches, triangulated with a stage's cameras, are a sanity bound.
 
 OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,
 staging) and moved into place at the end, so it is written whole or not at all; the inputs
@@ -29,7 +29,8 @@ from .cameras import image_observations, invertible_fraction, set_freedom
 from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
-from .features import FeatureResult, adjust, camera_groups, densify
+from .features import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
+from .geometry import rotation_angle_deg
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .model import PoRFModel
 from .report import make_report, plot_report
@@ -238,7 +239,7 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
 
 
 def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Reconstruction, ev: Evidence,
-               ev_start: Evidence, ev_in: Evidence, stages: dict) -> bool:
+               ev_start: Evidence, ev_in: Evidence, stages: dict, tie_keeps: bool = True) -> bool:
     """Keep the joint stage's cameras unless the held-out pairs' matches agree significantly
     better with the cameras it started from, or agree worse with them than with the input's
     (significantly better is needed where it started from the input), or the database's matches
@@ -246,7 +247,9 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
     (:func:`gate`). Both measures go into ``stages``. A tie with its start keeps the joint stage:
     with the iterate average it ended at or below its start in 9 of 12 benchmark runs with ground
     truth (the other 3 within 0.0013 deg; benchmarks/curves.py), and a difference the held-out
-    matches cannot see is one that does not matter to them."""
+    matches cannot see is one that does not matter to them. Where the feature stage would be
+    refitted on all pairs (``tie_keeps`` false: :func:`refit_all_pairs`, worth 0.011 deg on DTU
+    scan65 against the joint stage's +-0.0013), the joint stage must be significantly better."""
     d = heldout_distances({"input": ws.rec, "start": start, "joint": posed}, ws.heldout)
     held = heldout_summary(ws, d)
     if len(d["joint"]) < 2:
@@ -255,14 +258,48 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
         return kept
     vs_input = (significantly_lower(d["joint"], d["input"]) if start is ws.rec
                 else bool(d["joint"].mean() <= d["input"].mean()))
-    kept = not significantly_lower(d["start"], d["joint"]) and vs_input and ev.sane(ev_in)
-    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held}
+    vs_start = not significantly_lower(d["start"], d["joint"]) if tie_keeps else significantly_lower(d["joint"],
+                                                                                                   d["start"])
+    kept = vs_start and vs_input and ev.sane(ev_in)
+    stages["joint_stage"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout", "heldout": held,
+                             "tie_keeps": tie_keeps}
     (logger.info if kept else logger.warning)(
         "joint_stage %s: the held-out pairs' matches give %.4f px with its cameras, %.4f px with those it"
         " started from, %.4f px with the input's; the database's matches %.3f px, against %.3f px with the input"
         " cameras", "kept" if kept else "not kept", d["joint"].mean(), d["start"].mean(), d["input"].mean(),
         ev.mean_reprojection_error_px, ev_in.mean_reprojection_error_px)
     return kept
+
+
+def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
+                    ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
+                    image_ids: list[int]) -> FeatureResult | None:
+    """The decided feature stage (``start``, its layout and database) fitted again with the held-out
+    pairs matched in too, so the written cameras and points use every pair: holding 10 % out cost
+    DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is
+    left to judge it but the database's sanity bound; ``None`` where it fails that. Only for a
+    feature stage with held-out pairs and a private database (descriptors to match them with)."""
+    layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
+    dense = folder / "database_dense.db"  # keypoint adjustment is redone on the tracks of all pairs
+    database = with_heldout_pairs(ws, dense if dense.is_file() else feat.database, folder / "database_all.db",
+                                  conf.features, log, show_progress)
+    if stages.get("keypoint_adjustment", {}).get("kept"):
+        adjusted, _ = adjust_keypoints(read_matches(database, image_ids), read_shapes(database, image_ids), images,
+                                       image_ids, conf.keypoints, show_progress)
+        write_adjusted(database, folder / "database_all_ka.db", adjusted)
+        database = folder / "database_all_ka.db"
+    refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start)
+    ev = evidence(refit.rec, ws, log)
+    R = [np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in sorted(ws.names)])
+         for rec in (start, refit.rec)]
+    moved = rotation_angle_deg(*R)
+    kept = ev.sane(ev_in)
+    stages["refit_all_pairs"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "evidence",
+                                 "pairs_added": len(ws.heldout), "mean_rotation_change_deg": float(np.mean(moved))}
+    (logger.info if kept else logger.warning)(
+        "refit on all pairs (%d held-out pairs added) %s: rotation change %.4f deg on average", len(ws.heldout),
+        "kept" if kept else "not kept (the database's matches fail the sanity bound)", float(np.mean(moved)))
+    return refit if kept else None
 
 
 def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
@@ -363,22 +400,33 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     matches = read_matches(feat.database, image_ids)
     scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
                         conf.intrinsics.mode == "all").to(device)
-    del images
     model = PoRFModel(scene, conf).to(device)
     timings["before_training"] = time.perf_counter() - t0
     result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
     posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
     check_finite(posed, "the joint optimisation")
-    chosen = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages) else start
+    refittable = conf.features.refit and bool(ws.heldout) and start is not ws.rec and feat.database.parent == run.feature
+    decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
+                                  tie_keeps=not refittable) else start
     timings["joint_stage"] = time.perf_counter() - t
+    chosen, refit = decided, None
+    if refittable and decided is start:  # the joint stage is fitted to 90 % of the pairs: not refitted
+        t = time.perf_counter()
+        refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, run.feature, log, show_progress, images,
+                                image_ids)
+        if refit is not None:
+            feat, chosen = refit, refit.rec
+        timings["refit_all_pairs"] = time.perf_counter() - t
 
     logger.info("re-triangulating the points with the refined cameras")
     final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
     check_finite(final, "the final triangulation")
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
-    d = heldout_distances({"input": ws.rec, "output": chosen}, ws.heldout)
-    held = {"input": None, "output": None, "change_percent": None, "pairs": len(ws.heldout), "matches": len(d["input"])}
+    # judged on the cameras decided before any refit (the refit has seen the held-out pairs)
+    d = heldout_distances({"input": ws.rec, "output": decided}, ws.heldout)
+    held = {"input": None, "output": None, "change_percent": None, "pairs": len(ws.heldout), "matches": len(d["input"]),
+            "refit_on_all_pairs": refit is not None}
     if len(d["input"]) >= 2:
         a, b = float(d["input"].mean()), float(d["output"].mean())
         held.update(input=a, output=b, change_percent=100 * (b / a - 1) if a > 0 else 0.0)

@@ -47,7 +47,8 @@ def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, 
 STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
                "feature_stage_cameras_apart": "feature stage (cameras apart)",
                "feature_stage_own_intrinsics": "feature stage (cameras apart, own intrinsics)",
-               "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage"}
+               "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage",
+               "refit_all_pairs": "refit on all pairs"}
 
 
 def summary_line(summary: dict) -> str:
@@ -56,6 +57,8 @@ def summary_line(summary: dict) -> str:
     held = summary["heldout_sampson_px"]
     if held["input"] is not None:
         held_txt = f"held-out Sampson {held['input']:.4f} -> {held['output']:.4f} px ({held['change_percent']:+.1f} %)"
+        if held.get("refit_on_all_pairs"):
+            held_txt += ", then refitted on all pairs"
     else:
         held_txt = "no held-out pairs"
     groups = summary["cameras_regrouped"]

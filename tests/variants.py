@@ -217,3 +217,4 @@ def overfitted(root: Path, seed: int = 0) -> Path:
     (root / "gt").mkdir()
     pycolmap.Reconstruction(str(BUNDLED / "gt")).write_binary(str(root / "gt"))
     return root
+
