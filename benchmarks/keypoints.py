@@ -9,7 +9,9 @@ scenes with ground truth (rotation error) and the real captures (held-out Sampso
 Per scene it builds colporf's workspace (10 % of the verified pairs held out), runs the feature stage
 without keypoint adjustment (``tracks=dense``: denser SIFT + BA, the default; ``user``: the BA on the
 database's own tracks), then, per descriptor, keypoint adjustment and the BA again on the adjusted
-keypoints, from where the first pass ended (``colporf.refine.adjusted_features``). Both candidates are
+keypoints, from where the first pass ended (``colporf.refine.adjusted_features``), and, for the first
+descriptor, the refit on all pairs of what the gates decided (``colporf.refine.refit_all_pairs``; the
+held-out pairs then have been fitted, so it has no held-out figure). Both candidates are
 scored whatever the gate decides: mean rotation error against the ground truth where there is one, and
 the held-out pairs' mean Sampson distance (px, capped at 4) everywhere; the gate's decision is
 printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
@@ -104,6 +106,16 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
                      "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds,
                      "ka_seconds": stats["seconds"], "kept": kept, "ka": stats,
                      "gate": st["keypoint_adjustment"]["heldout"]})
+        if descriptor == descriptors[0] and conf.holdout > 0 and conf.features.densify:
+            # the refit on all pairs (colporf.refine.refit_all_pairs) of what the gates decided
+            decided, feat_decided = (ka.rec, ka) if kept else (start, feat)
+            t = time.perf_counter()
+            refit = cref.refit_all_pairs(ws, conf, feat_decided, decided, ev_in, {**stages, **st}, root / "feature",
+                                         log, show_progress, images, ids)
+            if refit is not None:
+                rows.append({"scene": name, "tracks": tracks, "variant": f"refit (KA {descriptor} {'kept' if kept else 'not kept'})",
+                             "rotation_deg": score(refit.rec, ws, gt), "heldout_px": None,
+                             "seconds": time.perf_counter() - t})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     for r in rows:
         r["peak_rss_gib"] = peak

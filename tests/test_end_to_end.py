@@ -75,6 +75,8 @@ def test_report_is_complete(default_refine: dict):
     assert out_px["input"] == pytest.approx(px["input"]) and out_px["output"] < 0.8 * out_px["input"]
     assert out_px["change_percent"] == pytest.approx(100 * (out_px["output"] / out_px["input"] - 1))
     assert summary["line"] in default_refine["result"].output  # the run's last words
+    refit = report["stages"].get("refit_all_pairs")  # the decided feature stage, fitted again on every pair
+    assert joint["kept"] or (refit["kept"] and refit["pairs_added"] == held["pairs"] and out_px["refit_on_all_pairs"])
 
 
 def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):
