@@ -64,6 +64,7 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
     return kept
 
 
+DENSE_DB = "database_dense.db"  # the feature stage's denser SIFT, in the run's feature folder
 CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
               "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
 
@@ -80,7 +81,7 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     (:func:`keypoint_stage`). The denser database grows in ``folder`` (an interrupted run
     continues it)."""
     f, mode = conf.features, conf.intrinsics.mode
-    dense = densify(ws, f, folder / "database_dense.db", log, show_progress) if f.densify else ws.database
+    dense = densify(ws, f, folder / DENSE_DB, log, show_progress) if f.densify else ws.database
     physical = adjust(ws, dense, mode, f, log, show_progress)
     if not f.bundle_adjust:
         return physical, physical.rec, ev_in
@@ -278,11 +279,11 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
     pairs matched in too, so the written cameras and points use every pair: holding 10 % out cost
     DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is
     left to judge it but the database's sanity bound; ``None`` where it fails that. Only for a
-    feature stage with held-out pairs and a private database (descriptors to match them with)."""
+    feature stage with held-out pairs and the denser database (``DENSE_DB`` in ``folder``: the
+    descriptors to match them with)."""
     layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
-    dense = folder / "database_dense.db"  # keypoint adjustment is redone on the tracks of all pairs
-    database = with_heldout_pairs(ws, dense if dense.is_file() else feat.database, folder / "database_all.db",
-                                  conf.features, log, show_progress)
+    database = with_heldout_pairs(ws, folder / DENSE_DB, folder / "database_all.db", conf.features, log,
+                                  show_progress)  # keypoint adjustment is then redone on the tracks of all pairs
     if stages.get("keypoint_adjustment", {}).get("kept"):
         adjusted, _ = adjust_keypoints(read_matches(database, image_ids), read_shapes(database, image_ids), images,
                                        image_ids, conf.keypoints, show_progress)
@@ -405,7 +406,8 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
     posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
     check_finite(posed, "the joint optimisation")
-    refittable = conf.features.refit and bool(ws.heldout) and start is not ws.rec and feat.database.parent == run.feature
+    refittable = (conf.features.refit and bool(ws.heldout) and start is not ws.rec
+                  and (run.feature / DENSE_DB).is_file())
     decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
                                   tie_keeps=not refittable) else start
     timings["joint_stage"] = time.perf_counter() - t
