@@ -21,6 +21,7 @@ from .trainer import TrainResult
 FOCAL_FLAG = 0.05  # relative focal change reported as large
 PP_FLAG = 0.02  # principal point shift, fraction of the shorter side
 ROTATION_FLAG_DEG = 2.0  # per-image rotation change reported as large (inputs are expected ~1 deg off)
+MAX_IMAGE_FLAGS = 10  # beyond this many large per-image changes, one line says how many
 
 
 def _poses(rec: pycolmap.Reconstruction, image_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -29,18 +30,34 @@ def _poses(rec: pycolmap.Reconstruction, image_ids: list[int]) -> tuple[np.ndarr
 
 
 def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, image_ids: list[int],
-                  rot: np.ndarray) -> list[str]:
-    """Plain-language flags for changes far beyond what pose refinement should do."""
-    flags = []
-    for cam_id in sorted({rec.images[i].camera_id for i in image_ids}):
+                  rot: np.ndarray, regrouped: list[dict]) -> list[str]:
+    """Plain-language flags for changes far beyond what pose refinement should do; cameras
+    regrouped into one physical camera get one line per group, not one per camera."""
+    def large(cam_id: int) -> bool:
         a, b = rec.cameras[cam_id], final.cameras[cam_id]
         df, dpp = intrinsics_change(a, b)
-        if abs(df) > FOCAL_FLAG or dpp > PP_FLAG * min(a.width, a.height):
+        return abs(df) > FOCAL_FLAG or dpp > PP_FLAG * min(a.width, a.height)
+
+    flags, grouped = [], {c for g in regrouped for c in g["camera_ids"]}
+    for g in (g for g in regrouped if any(large(c) for c in g["camera_ids"])):
+        focal = [rec.cameras[c].mean_focal_length() for c in g["camera_ids"]]
+        out = final.cameras[g["camera_ids"][0]]
+        flags.append(f"cameras {', '.join(map(str, g['camera_ids'][:3]))}{', ...' if len(focal) > 3 else ''}"
+                     f" ({len(focal)}) refined as one physical camera: focal lengths {min(focal):.1f}-{max(focal):.1f}"
+                     f" -> {out.mean_focal_length():.1f}")
+    for cam_id in sorted({rec.images[i].camera_id for i in image_ids} - grouped):
+        if large(cam_id):
+            a, b = rec.cameras[cam_id], final.cameras[cam_id]
+            df, dpp = intrinsics_change(a, b)
             flags.append(f"camera {cam_id}: focal length {a.mean_focal_length():.1f} -> {b.mean_focal_length():.1f}"
                          f" ({100 * df:+.1f} %), principal point moved {dpp:.1f} px")
-    for image_id, r in zip(image_ids, rot):
-        if r > ROTATION_FLAG_DEG:
-            flags.append(f"image {rec.images[image_id].name}: rotated by {r:.2f} deg")
+    turned = [(r, rec.images[i].name) for i, r in zip(image_ids, rot) if r > ROTATION_FLAG_DEG]
+    if len(turned) > MAX_IMAGE_FLAGS:
+        r, name = max(turned)
+        flags.append(f"{len(turned)} images rotated by more than {ROTATION_FLAG_DEG:g} deg (the most: {name}, {r:.2f} deg;"
+                     " report.json per_image has them all)")
+    else:
+        flags += [f"image {name}: rotated by {r:.2f} deg" for r, name in turned]
     return flags
 
 
@@ -90,7 +107,7 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
                           "params_after_features": list(map(float, start.cameras[cid].params)),
                           "params_out": list(map(float, final.cameras[cid].params))}
                for cid in sorted({rec.images[i].camera_id for i in ids})}
-    warnings = large_changes(rec, final, ids, rot)
+    warnings = large_changes(rec, final, ids, rot, regrouped)
     for w in warnings:
         logger.warning("large change: %s", w)
     last = result.history[-1] if result.history else {}
