@@ -94,12 +94,12 @@ def test_text_model_in_text_model_out(perturbed_project: Path, tmp_path: Path):
     text = tmp_path / "project" / "sparse" / "0"
     text.mkdir(parents=True)
     pycolmap.Reconstruction(str(perturbed_project / "sparse" / "0")).write_text(str(text))
-    out = tmp_path / "out"
-    result = run_cli("refine", text, perturbed_project / "images", "-o", out, "--iters", "10",
+    out, short = tmp_path / "out", ["--iters", "10", "--set", "features.refit=false"]  # the format, not accuracy
+    result = run_cli("refine", text, perturbed_project / "images", "-o", out, *short,
                      "--database", perturbed_project / "database.db", "-q")
     assert result.exit_code == 0, result.stderr
     assert (out / "images.txt").is_file() and not (out / "images.bin").exists()
-    overwrite = run_cli("refine", text, perturbed_project / "images", "-o", out, "--iters", "10", "--overwrite",
+    overwrite = run_cli("refine", text, perturbed_project / "images", "-o", out, *short, "--overwrite",
                         "--database", perturbed_project / "database.db", "-q")
     assert overwrite.exit_code == 0, overwrite.stderr
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out")] == []
