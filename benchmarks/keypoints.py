@@ -113,7 +113,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
             refit = cref.refit_all_pairs(ws, conf, feat_decided, decided, ev_in, {**stages, **st}, root / "feature",
                                          log, show_progress, images, ids)
             if refit is not None:
-                rows.append({"scene": name, "tracks": tracks, "variant": f"refit (KA {descriptor} {'kept' if kept else 'not kept'})",
+                rows.append({"scene": name, "tracks": tracks,
+                             "variant": f"refit (KA {descriptor} {'kept' if kept else 'not kept'})",
                              "rotation_deg": score(refit.rec, ws, gt), "heldout_px": None,
                              "seconds": time.perf_counter() - t})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

@@ -3,7 +3,8 @@
 
     python benchmarks/real.py                      # tank (as-built database) and mouse
     python benchmarks/real.py --captures tank --set render.rays=256
-    python benchmarks/real.py --quick                # the bundled scene, 20 iterations, no KA or refit (the suite runs it)
+    python benchmarks/real.py --quick                # the bundled scene, 20 iterations, no KA or refit
+                                                     # (the suite runs it)
 
 Each capture runs as its own process (`colporf refine`, defaults), timed, with its peak RSS read
 from the kernel (getrusage of the child). The tables come from each run's report.json: its summary
@@ -57,7 +58,8 @@ def run(name: str, out_root: Path, extra: list[str]) -> dict:
 @click.option("--captures", default="tank,mouse", show_default=True)
 @click.option("--out", "out_root", type=click.Path(path_type=Path), default=ROOT / "runs" / "real", show_default=True)
 @click.option("--set", "overrides", multiple=True)
-@click.option("--quick", is_flag=True, help="The bundled scene, 20 iterations, no keypoint adjustment or refit: the tables' code, in seconds.")
+@click.option("--quick", is_flag=True,
+              help="The bundled scene, 20 iterations, no keypoint adjustment or refit: the tables' code, in seconds.")
 def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool) -> None:
     if quick:
         captures, overrides = "bundled", (*overrides, "iters=20", "keypoints.adjust=false", "features.refit=false")

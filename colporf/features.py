@@ -143,9 +143,9 @@ def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], con
 
 def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureConfig, log: Path,
                        show_progress: bool) -> Path:
-    """``out``: a copy of the feature stage's ``database`` (denser or adjusted keypoints, with their
-    descriptors) in which the held-out pairs are matched and verified too, for the refit on all
-    pairs once every stage is decided. Redone whole if an interrupted run left one."""
+    """``out``: a copy of the denser ``database`` (keypoints with their descriptors) in which the
+    held-out pairs are matched and verified too, for the refit on all pairs once every stage is
+    decided. Redone whole if an interrupted run left one."""
     tmp = out.with_name(out.name + ".tmp")
     shutil.copyfile(database, tmp)
     match_pairs(ws, tmp, [(p.image_id1, p.image_id2) for p in ws.heldout], conf, log, show_progress,
@@ -199,8 +199,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
         grouped.update_point_3d_errors()
         error_before = grouped.compute_mean_reprojection_error()
         with native_stderr_to(log):
-            # focal length and principal point first, distortion then from there: from a start without
-            # distortion (a physical camera from over-fitted ones) all at once can diverge (tank)
+            # focal length and principal point first, distortion then from there (a warm start; on tank's
+            # physical camera, started without distortion, freeing it still runs away and is demoted)
             steps = [(t, members) for t, members in (("focal-pp", ("focal-pp", "all")), ("all", ("all",)))
                      if any(g.free in members for g in groups)] or [("none", ())]
             for tier, members in steps:

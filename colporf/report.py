@@ -54,8 +54,8 @@ def large_changes(rec: pycolmap.Reconstruction, final: pycolmap.Reconstruction, 
     turned = [(r, rec.images[i].name) for i, r in zip(image_ids, rot) if r > ROTATION_FLAG_DEG]
     if len(turned) > MAX_IMAGE_FLAGS:
         r, name = max(turned)
-        flags.append(f"{len(turned)} images rotated by more than {ROTATION_FLAG_DEG:g} deg (the most: {name}, {r:.2f} deg;"
-                     " report.json per_image has them all)")
+        flags.append(f"{len(turned)} images rotated by more than {ROTATION_FLAG_DEG:g} deg (the most: {name},"
+                     f" {r:.2f} deg; report.json per_image has them all)")
     else:
         flags += [f"image {name}: rotated by {r:.2f} deg" for r, name in turned]
     return flags

@@ -62,9 +62,9 @@ class Scene:
 
     Cameras (index c) are the COLMAP cameras of the registered images; ``group`` [C] maps
     them to the physical camera whose intrinsics residual they share (turned members through
-    ``focal_swap``, ``pp_turn`` and ``dist_turn``, so they stay the group's camera turned). Pixels are uint8 and
-    unprojected when sampled (``unproject``, on the CPU); matched keypoints are unprojected
-    once. Matches index the flat keypoint table: ``match_a``/``match_b`` [M], grouped by pair
+    ``focal_swap``, ``pp_turn`` and ``dist_turn``, so they stay the group's camera turned).
+    Pixels are uint8 and unprojected when sampled (``unproject``, on the CPU); matched keypoints
+    are unprojected once. Matches index the flat keypoint table: ``match_a``/``match_b`` [M], grouped by pair
     (``pair_i``/``pair_j`` image indices, ``pair_offset``/``pair_count``).
     """
 

@@ -35,6 +35,7 @@ def random_poses(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def test_pose_fields_start_at_the_initial_pose_and_stay_within_alpha():
+    torch.manual_seed(0)  # the MLPs' initial weights: the bounds below hold to float32 round-off
     R0, C0 = random_poses(12)
     for cls in (PoseResidualField, PerFramePose):
         field = cls(R0, C0, PoseConfig())
@@ -56,8 +57,9 @@ def cameras(shared: bool = True, free: tuple[str, ...] = ("all",), n: int = 1) -
     return SimpleNamespace(group=torch.arange(n) % len(free), group_free=list(free),
                            f0=torch.tensor([[300.0, 300.0]]).repeat(n, 1), c0=torch.tensor([[160.0, 120.0]]).repeat(n, 1),
                            side=torch.full((n,), 240.0), shared_focal=torch.full((n,), shared),
-                           n_dist=torch.full((n,), 1), dist_dim=1, focal_swap=torch.zeros(n, dtype=torch.bool),
-                           pp_turn=torch.eye(2).repeat(n, 1, 1), dist_turn=torch.eye(1).repeat(n, 1, 1))
+                           n_dist=torch.full((n,), 1), dist_dim=1,
+                           focal_swap=torch.zeros(n, dtype=torch.bool), pp_turn=torch.eye(2).repeat(n, 1, 1),
+                           dist_turn=torch.eye(1).repeat(n, 1, 1))
 
 
 def test_intrinsics_residual_cannot_run_away():
@@ -100,7 +102,8 @@ def test_a_turned_member_stays_its_group_camera_turned():
     """An OPENCV camera and its portrait twin (turned clockwise) in one group: whatever the
     residual, the refined twin is the refined camera turned (focal lengths swapped, principal
     point and tangential terms rotated), so the written cameras stay consistent."""
-    native = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[300, 290, 161, 119, -0.1, 0.01, 0.002, -0.001])
+    native = pycolmap.Camera(model="OPENCV", width=320, height=240,
+                             params=[300, 290, 161, 119, -0.1, 0.01, 0.002, -0.001])
     cams = [native, turned(native, 1)]
     pinhole = [pinhole_params(c) for c in cams]
     scene = SimpleNamespace(group=torch.zeros(2, dtype=torch.long), group_free=["all"],
@@ -108,7 +111,8 @@ def test_a_turned_member_stays_its_group_camera_turned():
                             c0=torch.tensor(np.stack([p[1] for p in pinhole]), dtype=torch.float32),
                             side=torch.full((2,), 240.0), shared_focal=torch.zeros(2, dtype=torch.bool),
                             n_dist=torch.full((2,), 4), dist_dim=4, focal_swap=torch.tensor([False, True]),
-                            pp_turn=torch.tensor(np.stack([turn_rotation(t)[:2, :2] for t in (0, 1)]), dtype=torch.float32),
+                            pp_turn=torch.tensor(np.stack([turn_rotation(t)[:2, :2] for t in (0, 1)]),
+                                                 dtype=torch.float32),
                             dist_turn=torch.tensor(np.stack([distortion_turn(c, t, 4) for c, t in zip(cams, (0, 1))]),
                                                    dtype=torch.float32))
     model = IntrinsicsResidual(scene, IntrinsicsConfig())
