@@ -144,6 +144,14 @@ def photo_tags(path: Path) -> tuple:
     return (str(make or "").strip(), str(model or "").strip(), round(float(focal), 2) if focal else None)
 
 
+def _images_of(rec: pycolmap.Reconstruction, image_ids: list[int]) -> dict[int, list[int]]:
+    """Camera id -> its images among ``image_ids``."""
+    out: dict[int, list[int]] = {}
+    for i in image_ids:
+        out.setdefault(rec.images[i].camera_id, []).append(i)
+    return out
+
+
 def physical_groups(rec: pycolmap.Reconstruction, image_ids: list[int], tags: dict[int, tuple]) -> list[CameraGroup]:
     """Candidate physical cameras from what the photos say, whatever their fitted intrinsics:
     COLMAP cameras whose first image's EXIF ``tags`` (make, model, focal length; see
@@ -151,9 +159,7 @@ def physical_groups(rec: pycolmap.Reconstruction, image_ids: list[int], tags: di
     The orientation most of its images have is the group's frame; the others join it turned
     (:func:`turn_direction`). The shared start is the members' median in that frame, without
     distortion where the median's would not be invertible over the image."""
-    images_of: dict[int, list[int]] = {}
-    for i in image_ids:
-        images_of.setdefault(rec.images[i].camera_id, []).append(i)
+    images_of = _images_of(rec, image_ids)
     by_key: dict[tuple, list[int]] = {}
     for cam_id in sorted(images_of):
         cam = rec.cameras[cam_id]
@@ -204,9 +210,7 @@ def turn_direction(native: list[pycolmap.Camera], others: list[pycolmap.Camera])
 
 def apart_groups(rec: pycolmap.Reconstruction, image_ids: list[int]) -> list[CameraGroup]:
     """Every COLMAP camera on its own."""
-    images_of: dict[int, list[int]] = {}
-    for i in image_ids:
-        images_of.setdefault(rec.images[i].camera_id, []).append(i)
+    images_of = _images_of(rec, image_ids)
     return [CameraGroup([c], images_of[c], pycolmap.Camera(rec.cameras[c].todict())) for c in sorted(images_of)]
 
 

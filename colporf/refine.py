@@ -425,13 +425,11 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     check_finite(final, "the final triangulation")
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
-    # judged on the cameras decided before any refit (the refit has seen the held-out pairs)
-    d = heldout_distances({"input": ws.rec, "output": decided}, ws.heldout)
-    held = {"input": None, "output": None, "change_percent": None, "pairs": len(ws.heldout), "matches": len(d["input"]),
-            "refit_on_all_pairs": refit is not None}
-    if len(d["input"]) >= 2:
-        a, b = float(d["input"].mean()), float(d["output"].mean())
-        held.update(input=a, output=b, change_percent=100 * (b / a - 1) if a > 0 else 0.0)
+    # the cameras decided before any refit (the refit has seen the held-out pairs), as the joint gate scored them
+    joint = stages["joint_stage"]["heldout"]
+    a, b = joint["sampson_px"]["input"], joint["sampson_px"]["joint" if decided is posed else "start"]
+    held = {"input": a, "output": b, "change_percent": None if a is None else 100 * (b / a - 1) if a > 0 else 0.0,
+            "pairs": joint["pairs"], "matches": joint["matches"], "refit_on_all_pairs": refit is not None}
     regrouped = [g.describe() for g in feat.groups if len(g.camera_ids) > 1] if start is not ws.rec else []
     timings["total"] = time.perf_counter() - t0
     report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
