@@ -17,6 +17,15 @@ from .rundir import Interrupted
 PathArg = click.Path(path_type=Path)
 
 
+def quiet_half_built_objects() -> None:
+    """A stop can land inside any constructor (a progress bar's, say); the half-built object's
+    destructor then fails on the way out, and Python prints that as a traceback after the one line
+    that matters. On the way out of a stop, such failures go to the debug log instead."""
+    def hook(unraisable: "sys.UnraisableHookArgs") -> None:
+        logger.debug("after the stop, %s: %r", unraisable.err_msg or "ignored", unraisable.exc_value)
+    sys.unraisablehook = hook
+
+
 def run_guarded(fn, verbose: bool) -> None:
     """One clear line and a non-zero exit for every failure; a traceback only with --verbose."""
     try:
@@ -25,9 +34,11 @@ def run_guarded(fn, verbose: bool) -> None:
         click.echo(f"colporf: error: {e}", err=True)
         sys.exit(1)
     except Interrupted as e:
+        quiet_half_built_objects()
         click.echo(f"colporf: interrupted by {e}; {e.kept}", err=True)
         sys.exit(e.exit_code)
     except KeyboardInterrupt:
+        quiet_half_built_objects()
         click.echo("colporf: interrupted; nothing was written", err=True)
         sys.exit(130)
     except Exception as e:  # a bug, not bad input: still one line unless asked for more

@@ -256,6 +256,27 @@ def test_signal_stops_cleanly_and_says_what_was_kept(tmp_path: Path, signum: int
         assert_valid_output(out)
 
 
+def test_a_stop_inside_a_constructor_prints_no_traceback():
+    # CI once caught SIGINT inside tqdm.__init__: its __del__ then failed on the half-built bar, and
+    # Python printed that traceback after the one line. Replayed in a child (pytest hooks unraisables).
+    script = """
+import signal, sys
+from colporf.cli import run_guarded
+from colporf.rundir import Interrupted
+class Bar:
+    def __init__(self):
+        raise Interrupted(signal.SIGINT, "nothing was kept")
+    def __del__(self):
+        self.pos
+def build():
+    Bar()
+run_guarded(build, verbose=True)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["colporf: interrupted by SIGINT; nothing was kept"], proc.stderr
+
+
 def test_kill_9_leaves_a_stale_folder_that_the_next_run_resumes_or_cleans(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
