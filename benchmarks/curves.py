@@ -3,6 +3,7 @@
 iteration, per field capacity and seed, on scenes with exact or calibrated ground truth.
 
     python benchmarks/curves.py --scenes plain,dtu --fields grid,triplane --seeds 0,1,2 --iters 2000
+    python benchmarks/curves.py --quick --work /tmp/cq     # the bundled scene, 20 iterations (seconds)
 
 Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py: little texture, white
 background, thin rods; SfM is the limit; built into --work if missing), ``dtu`` (DTU scan65, protocol U:
@@ -34,7 +35,6 @@ import pycolmap
 
 import colporf.refine as cref
 from colporf.config import apply_overrides, confs
-from colporf.evidence import significantly_lower
 from colporf.features import FeatureResult
 from dtu import DATA as DTU_DATA
 from trajectory import refine_logged
@@ -92,20 +92,30 @@ class HeldOutLog:
         return self.last
 
 
+def swing(traj: list[dict], share: float = 0.2) -> float:
+    """Max - min of the raw iterate's rotation error over the last ``share`` of the iterations: how far
+    the poses still move when they should have settled (issue 19 asks for <= 0.01 deg)."""
+    raw = [p for p in traj if not p.get("averaged")]
+    last = [p["rotation_deg"] for p in raw if p["iteration"] >= (1 - share) * raw[-1]["iteration"]]
+    return float(max(last) - min(last))
+
+
 def run(scene: str, field: str, seed: int, iters: int, work: Path, cache: FeatureCache, held: HeldOutLog,
-        overrides: tuple[str, ...]) -> dict:
+        overrides: tuple[str, ...], variant: str = "") -> dict:
     sparse, images, database, gt_dir = scene_paths(scene, work)
     conf = apply_overrides(confs["default"](), list(overrides))
     conf.field.kind, conf.seed, conf.iters, conf.log_every = field, seed, iters, max(iters // 20, 1)
     conf.features.threads = 1
     cache.scene = scene
-    out = work / "runs" / f"{scene}_{field}_s{seed}_it{iters}{'_' + '_'.join(overrides) if overrides else ''}"
+    tag = "_" + variant if variant else "_" + "_".join(overrides) if overrides else ""
+    out = work / "runs" / f"{scene}_{field}_s{seed}_it{iters}{tag}"
     traj, report, wall = refine_logged(conf, sparse, images, out, database, pycolmap.Reconstruction(str(gt_dir)),
                                        show_progress=False)
     feature, joint = traj[0], traj[-1]
     st = report["stages"]
     kept = st["joint_stage"]["kept"]
-    return {"scene": scene, "field": field, "seed": seed, "iters": iters, "set": list(overrides), "wall_s": wall,
+    return {"scene": scene, "field": field, "variant": variant, "label": field + ("/" + variant if variant else ""),
+            "seed": seed, "iters": iters, "set": list(overrides), "wall_s": wall, "swing_deg": swing(traj),
             "ms_per_iter": report["timings_s"]["per_iteration_ms"], "trajectory": traj,
             "feature_deg": feature["rotation_deg"], "joint_deg": joint["rotation_deg"],
             "last_iterate_deg": traj[-2]["rotation_deg"], "heldout": st["joint_stage"].get("heldout"), "kept": kept,
@@ -122,15 +132,17 @@ def plot(records: list[dict], path: Path) -> None:
 
     scenes = sorted({r["scene"] for r in records})
     fig, axes = plt.subplots(3, len(scenes), figsize=(5 * len(scenes), 10), squeeze=False)
-    colours = {"grid": "tab:blue", "triplane": "tab:orange", "mlp": "tab:green"}
+    labels = sorted({r.get("label", r["field"]) for r in records})
+    colours = {k: f"C{i % 10}" for i, k in enumerate(labels)}
     for col, scene in enumerate(scenes):
         for r in (r for r in records if r["scene"] == scene):
             t = [p for p in r["trajectory"] if not p.get("averaged")]
             it = [p["iteration"] for p in t]
             for row, key in enumerate(("rotation_deg", "focal_rel", "pp_px")):
-                axes[row, col].plot(it, [p[key] for p in t], color=colours.get(r["field"], "k"), lw=1,
-                                    label=f"{r['field']} seed {r['seed']}")
-                axes[row, col].scatter([it[-1]], [r["trajectory"][-1][key]], color=colours.get(r["field"], "k"), s=12)
+                axes[row, col].plot(it, [p[key] for p in t], color=colours[r.get("label", r["field"])], lw=1,
+                                    label=f"{r.get('label', r['field'])} seed {r['seed']}")
+                axes[row, col].scatter([it[-1]], [r["trajectory"][-1][key]], s=12,
+                                       color=colours[r.get("label", r["field"])])
         axes[0, col].set_title(f"{scene}: mean rotation error (deg)")
         axes[1, col].set_title("mean relative focal error")
         axes[2, col].set_title("mean principal point error (px)")
@@ -148,8 +160,17 @@ def plot(records: list[dict], path: Path) -> None:
 @click.option("--threads", type=int, default=2, show_default=True)
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-curves"), show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
+@click.option("--variant", "variants", multiple=True, metavar="NAME:KEY=VALUE,...",
+              help="A named set of settings run beside the others (repeatable; default: one run with --set only).")
+@click.option("--quick", is_flag=True, help="--scenes bundled --fields grid --seeds 0 --iters 20.")
 def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: Path,
-         overrides: tuple[str, ...]) -> None:
+         overrides: tuple[str, ...], variants: tuple[str, ...], quick: bool) -> None:
+    if quick:
+        scenes, fields, seeds, iters = "bundled", "grid", "0", 20
+    sets = {"": overrides}
+    if variants:
+        sets = {v.split(":", 1)[0]: (*overrides, *[kv for kv in v.split(":", 1)[1].split(",") if kv])
+                for v in variants}
     import torch
     from colporf.cli import setup_logging
 
@@ -160,41 +181,43 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
     cref.feature_stage, cref.heldout_distances = cache, held
     results_path = work / "curves.json"
     records = json.loads(results_path.read_text()) if results_path.is_file() else []
-    done = {(r["scene"], r["field"], r["seed"], r["iters"], tuple(r.get("set", ()))) for r in records}
+    done = {(r["scene"], r["field"], r.get("variant", ""), r["seed"], r["iters"], tuple(r.get("set", ())))
+            for r in records}
     for seed in map(int, seeds.split(",")):  # seeds outermost: a cut-short run still covers every scene and field
         for scene in [s for s in scenes.split(",") if s]:  # --scenes "": only the table of stored runs
             for field in fields.split(","):
-                if (scene, field, seed, iters, overrides) in done:
-                    continue
-                t0 = time.perf_counter()
-                r = run(scene, field, seed, iters, work, cache, held, overrides)
-                records.append(r)
-                results_path.write_text(json.dumps(records, indent=1))  # after every run: resumable
-                click.echo(f"{scene:8s} {field:9s} seed {seed}: feature {r['feature_deg']:.4f} -> joint "
-                           f"{r['joint_deg']:.4f} deg (last iterate {r['last_iterate_deg']:.4f}); gate "
-                           f"{'kept' if r['kept'] else 'not kept'} ({'right' if r['gate_right'] else 'WRONG'}); "
-                           f"{r['ms_per_iter']:.0f} ms/iter, {time.perf_counter() - t0:.0f} s")
+                for variant, settings in sets.items():
+                    if (scene, field, variant, seed, iters, settings) in done:
+                        continue
+                    t0 = time.perf_counter()
+                    r = run(scene, field, seed, iters, work, cache, held, settings, variant)
+                    records.append(r)
+                    results_path.write_text(json.dumps(records, indent=1))  # after every run: resumable
+                    click.echo(f"{scene:8s} {r['label']:9s} seed {seed}: feature {r['feature_deg']:.4f} -> joint "
+                               f"{r['joint_deg']:.4f} deg (last iterate {r['last_iterate_deg']:.4f}, swing "
+                               f"{r['swing_deg']:.4f}); gate {'kept' if r['kept'] else 'not kept'} "
+                               f"({'right' if r['gate_right'] else 'WRONG'}); {r['ms_per_iter']:.0f} ms/iter, "
+                               f"{time.perf_counter() - t0:.0f} s")
+    for r in records:  # runs stored before variants existed
+        r.setdefault("label", r["field"])
+        r.setdefault("swing_deg", swing(r["trajectory"]))
     click.echo(f"\n{'scene':8s} {'field':9s} {'iters':>5s} {'feature deg':>11s} {'joint deg (seeds)':>30s} "
-               f"{'change':>7s} {'gate right':>10s}")
+               f"{'change':>7s} {'swing max':>9s} {'gate right':>10s}")
     for scene in sorted({r["scene"] for r in records}):
-        for field in sorted({r["field"] for r in records if r["scene"] == scene}):
-            rs = [r for r in records if r["scene"] == scene and r["field"] == field and r["iters"] == iters]
+        for label in sorted({r["label"] for r in records if r["scene"] == scene}):
+            rs = [r for r in records if r["scene"] == scene and r["label"] == label and r["iters"] == iters]
             if not rs:
                 continue
             fd, jd = rs[0]["feature_deg"], [r["joint_deg"] for r in rs]
-            click.echo(f"{scene:8s} {field:9s} {iters:5d} {fd:11.4f} {' '.join(f'{d:.4f}' for d in jd):>30s} "
-                       f"{100 * (np.mean(jd) / fd - 1):+6.1f}% {sum(r['gate_right'] for r in rs)}/{len(rs):>8}")
-    for r in records:  # the gate's decision under the current rule, where the distances were kept
-        if r.get("heldout_px"):
-            start, joint = (np.asarray(r["heldout_px"][k]) for k in ("start", "joint"))
-            r["kept"] = not significantly_lower(start, joint)
-            r["gate_right"] = r["kept"] == (r["joint_deg"] < r["feature_deg"])
+            click.echo(f"{scene:8s} {label:9s} {iters:5d} {fd:11.4f} {' '.join(f'{d:.4f}' for d in jd):>30s} "
+                       f"{100 * (np.mean(jd) / fd - 1):+6.1f}% {max(r['swing_deg'] for r in rs):9.4f} "
+                       f"{sum(r['gate_right'] for r in rs)}/{len(rs):>8}")
     click.echo(f"\n{'scene':8s} {'field':9s} seed {'feature':>8s} {'joint':>8s} {'last it':>8s} {'focal %':>13s} "
                f"{'pp px':>13s} {'inv_s':>6s} {'colour':>6s} {'held-out px start/joint':>24s} kept right")
     for r in records:
         a, b = r["trajectory"][0], r["trajectory"][-1]
         ho = r["heldout"]["sampson_px"]
-        click.echo(f"{r['scene']:8s} {r['field']:9s} {r['seed']:4d} {r['feature_deg']:8.4f} {r['joint_deg']:8.4f} "
+        click.echo(f"{r['scene']:8s} {r['label']:9s} {r['seed']:4d} {r['feature_deg']:8.4f} {r['joint_deg']:8.4f} "
                    f"{r['last_iterate_deg']:8.4f} {100 * a['focal_rel']:6.3f}>{100 * b['focal_rel']:6.3f} "
                    f"{a['pp_px']:6.2f}>{b['pp_px']:6.2f} {r['inv_s']:6.1f} {r['final_losses']['colour']:6.3f} "
                    f"{ho['start']:11.4f}/{ho['joint']:.4f} {'yes' if r['kept'] else 'no':>4s} "
@@ -202,7 +225,7 @@ def main(scenes: str, fields: str, seeds: str, iters: int, threads: int, work: P
     right = [r["gate_right"] for r in records if r.get("heldout_px")]
     matters = [r["gate_right"] for r in records if r.get("heldout_px")
                and abs(r["joint_deg"] - r["feature_deg"]) > 0.005]
-    click.echo(f"gate (current rule) right in {sum(right)}/{len(right)} runs; in {sum(matters)}/{len(matters)} "
+    click.echo(f"gate right in {sum(right)}/{len(right)} runs; in {sum(matters)}/{len(matters)} "
                f"of those where the two differ by more than 0.005 deg")
     plot(records, work / "curves.png")
     click.echo(f"wrote {results_path} and {work / 'curves.png'}")

@@ -1,13 +1,19 @@
 #!/usr/bin/env python
 """DTU scan65 pose-accuracy benchmark (issue 3): COLMAP -> baselines -> colporf rows vs the calibration.
 
-    python benchmarks/dtu.py --quick            # rows U, P4, P1 at the default budget, < 15 min on 2 CPU cores
+    python benchmarks/dtu.py --short            # rows U, P4, P1 at the default budget, < 15 min on 2 CPU cores
+    python benchmarks/dtu.py --quick --work /tmp/dq   # the same rows on a stand-in, 20 iterations (seconds)
     python benchmarks/dtu.py --rows U,P1,P2,P3,P4,P4F,L4,L4F --iters 1000 --threads 2
 
 Rows: U is the user's command (colporf defaults from the SfM model). P1-P4 are the paper's ablation
 under its conditions (GT PINHOLE put into the model, intrinsics fixed, joint optimisation only, no
 feature stage); P4F and L4F add colporf's feature stage (denser SIFT + BA) to P4 and to L4 (P4 from
 the noisy linear-init cameras).
+
+The stand-in (``--quick``, so that the script cannot rot unseen): the bundled scene's 24 views and
+exact poses written in DTU's layout (``images/``, ``cameras_800x600.npz`` at the images' own size,
+``cameras_linear_init.npz`` at twice it with 2 deg noise, ``mask/`` from the ray tracer), through
+the same code.
 
 Cached in --work: the SfM (pycolmap: CPU SIFT, exhaustive matching, one SIMPLE_RADIAL camera, incremental
 mapping, 1 thread, fixed seeds), ``gt/`` (calibration poses in DTU mm, GT PINHOLE), start models, runs.
@@ -42,6 +48,7 @@ from colporf.evaluate import evaluate
 from colporf.writer import triangulate, updated_model
 from trajectory import refine_logged, time_to
 
+ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65"  # ../shared beside the repo
 COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
 Cameras = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # name -> (K npz convention, R, t)
@@ -70,7 +77,8 @@ ROWS = {
 }
 ABLATION = ("P1", "P2", "P3", "P4")
 QUICK_ROWS = ("U", "P4", "P1")
-QUICK_ITERS = 500  # the default budget; 3 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U): ~8 min
+SHORT_ITERS = 500  # the default budget; 3 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U): ~8 min
+QUICK_ITERS = 20
 
 
 def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -87,22 +95,72 @@ def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, R, t
 
 
-def load_cameras(path: Path, half: bool) -> Cameras:
-    """image name -> (K at 800x600, npz convention; world-to-camera R, t in mm) of all 49 images."""
+def image_names(data: Path) -> list[str]:
+    """The views in order: world_mat_i belongs to the i-th name (DTU: 000000.jpg ... 000048.jpg)."""
+    return sorted(p.name for p in (data / "images").iterdir() if p.suffix.lower() in (".jpg", ".png"))
+
+
+def image_size(data: Path) -> tuple[int, int]:
+    h, w = cv2.imread(str(data / "images" / image_names(data)[0])).shape[:2]
+    return w, h
+
+
+def load_cameras(path: Path, half: bool, names: list[str]) -> Cameras:
+    """image name -> (K at the images' size, npz convention; world-to-camera R, t in mm)."""
     d, out = np.load(path), {}
-    for i in range(49):
+    for i, name in enumerate(names):
         K, R, t = decompose(d[f"world_mat_{i}"][:3].astype(np.float64))
         if half:  # 1600x1200 -> 800x600, both with integer = pixel centre
             K = np.diag([0.5, 0.5, 1.0]) @ K
             K[:2, 2] -= 0.25
-        out[f"{i:06d}.jpg"] = (K, R, t)
+        out[name] = (K, R, t)
     return out
 
 
-def pinhole(K: np.ndarray, camera_id: int) -> pycolmap.Camera:
+def pinhole(K: np.ndarray, camera_id: int, size: tuple[int, int]) -> pycolmap.Camera:
     """A COLMAP PINHOLE camera from an npz-convention K (its skew, ~1e-4 px, is dropped)."""
     params = [K[0, 0], K[1, 1], K[0, 2] + COLMAP_SHIFT, K[1, 2] + COLMAP_SHIFT]
-    return pycolmap.Camera(model="PINHOLE", width=800, height=600, params=params, camera_id=camera_id)
+    return pycolmap.Camera(model="PINHOLE", width=size[0], height=size[1], params=params, camera_id=camera_id)
+
+
+def write_standin(dest: Path) -> Path:
+    """The bundled scene in DTU's layout (see the module docstring); built once."""
+    if (dest / "mask").is_dir():
+        return dest
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
+    ms = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ms)
+    scene, tmp = ROOT / "examples" / "scene", dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "images").mkdir(parents=True)
+    (tmp / "mask").mkdir()
+    gt = pycolmap.Reconstruction(str(scene / "gt"))
+    rng, mats, lin = np.random.default_rng(0), {}, {}
+    for i, im in enumerate(sorted(gt.images.values(), key=lambda im: im.name)):
+        cam = gt.cameras[im.camera_id]
+        K = cam.calibration_matrix().copy()
+        K[:2, 2] -= COLMAP_SHIFT
+        pose = im.cam_from_world()
+        R, t = pose.rotation.matrix(), pose.translation
+        mats[f"world_mat_{i}"] = np.vstack([K @ np.c_[R, t], [0, 0, 0, 1]])
+        noise = pycolmap.Rotation3d(rng.normal(size=3) * np.deg2rad(2.0) / np.sqrt(3)).matrix()
+        K2 = K.copy()  # at twice the size: what load_cameras(half=True) halves back
+        K2[:2, 2] += 0.25
+        K2 = np.diag([2.0, 2.0, 1.0]) @ K2
+        lin[f"world_mat_{i}"] = np.vstack([K2 @ np.c_[noise @ R, noise @ t], [0, 0, 0, 1]])
+        shutil.copyfile(scene / "images" / im.name, tmp / "images" / f"{i:06d}.png")
+        col, row = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        rays = cam.cam_from_img(np.c_[col.ravel(), row.ravel()])
+        d = np.c_[rays, np.ones(len(rays))] @ R  # world directions (R^T applied to each row)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        _, _, idx = ms.trace(np.broadcast_to(im.projection_center(), d.shape), d)
+        cv2.imwrite(str(tmp / "mask" / f"{i:03d}.png"), np.where(idx.reshape(col.shape) >= 1, 255, 0).astype(np.uint8))
+    np.savez(tmp / "cameras_800x600.npz", **mats)
+    np.savez(tmp / "cameras_linear_init.npz", **lin)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    return dest
 
 
 def build_sfm(work: Path, images: Path) -> dict:
@@ -140,7 +198,7 @@ def build_sfm(work: Path, images: Path) -> dict:
     return t
 
 
-def build_gt(work: Path, gt: Cameras) -> pycolmap.Reconstruction:
+def build_gt(work: Path, gt: Cameras, size: tuple[int, int]) -> pycolmap.Reconstruction:
     """gt/: calibration poses, GT PINHOLE (one shared camera if all K agree to 0.01 px), database ids."""
     db = pycolmap.Database.open(str(work / "database.db"))
     ids = {im.name: im.image_id for im in db.read_all_images()}
@@ -148,11 +206,11 @@ def build_gt(work: Path, gt: Cameras) -> pycolmap.Reconstruction:
     rec, Ks = pycolmap.Reconstruction(), np.stack([K for K, _, _ in gt.values()])
     shared = float(np.abs(Ks - Ks.mean(0)).max()) < 0.01
     if shared:
-        rec.add_camera_with_trivial_rig(pinhole(Ks.mean(0), 1))
+        rec.add_camera_with_trivial_rig(pinhole(Ks.mean(0), 1, size))
     for name, image_id in sorted(ids.items()):
         K, R, t = gt[name]
         if not shared:
-            rec.add_camera_with_trivial_rig(pinhole(K, image_id))
+            rec.add_camera_with_trivial_rig(pinhole(K, image_id, size))
         rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1 if shared else image_id,
                                                         image_id=image_id), pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
     (work / "gt").mkdir(exist_ok=True)
@@ -228,7 +286,7 @@ def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, s
             "grid_dx_dy_median": [[dx, dy, m] for (dx, dy), m in sorted(grid.items())]}
 
 
-def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tuple[Path, Path]],
+def run_row(key: str, iters: int, device: str, work: Path, data: Path, starts: dict[str, tuple[Path, Path]],
             gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
     """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
     import torch
@@ -246,7 +304,7 @@ def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tup
     if not row.epipolar:
         conf.loss.epipolar = 0.0
     model_dir, database = starts[row.start]
-    traj, report, wall = refine_logged(conf, model_dir, DATA / "images", out, database, gt_rec, sys.stderr.isatty())
+    traj, report, wall = refine_logged(conf, model_dir, data / "images", out, database, gt_rec, sys.stderr.isatty())
     res = evaluate(read_model(out), gt_rec)
     record = {"row": key, "label": row.label, "config": asdict(row), "iters": iters, "wall_s": wall,
               "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
@@ -259,7 +317,7 @@ def run_row(key: str, iters: int, device: str, work: Path, starts: dict[str, tup
     return record
 
 
-def make_starts(work: Path, sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera,
+def make_starts(work: Path, data: Path, sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera,
                 lin: Cameras) -> dict[str, tuple[Path, Path]]:
     """(model, database) per start: SfM; SfM poses + GT PINHOLE; linear-init poses + GT PINHOLE
     (re-triangulated). COLMAP's triangulator (run by colporf at the end) requires the database camera
@@ -283,7 +341,7 @@ def make_starts(work: Path, sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camer
         ids = sorted(i for i, im in gtk.images.items() if im.has_pose)
         Rt = [lin[gtk.images[i].name][1:] for i in ids]
         posed = updated_model(gtk, ids, np.stack([R.T for R, _ in Rt]), np.stack([-R.T @ t for R, t in Rt]), {})
-        posed = triangulate(posed, db_gtk, DATA / "images", work / "starts" / "tri", work / "starts" / "colmap.log")
+        posed = triangulate(posed, db_gtk, data / "images", work / "starts" / "tri", work / "starts" / "colmap.log")
         shutil.rmtree(work / "starts" / "tri")
         starts["linear_gtK"][0].mkdir(parents=True)
         posed.write_binary(str(starts["linear_gtK"][0]))
@@ -317,15 +375,17 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
 @click.command()
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-dtu65"), show_default=True)
 @click.option("--rows", "rows_arg", help=f"Comma list of {','.join(ROWS)}, or 'none' (baselines only). "
-              f"Default: all; --quick: {','.join(QUICK_ROWS)}.")
-@click.option("--iters", type=click.IntRange(min=1), help=f"Iterations per row (default: colporf's; --quick: {QUICK_ITERS}).")
+              f"Default: all; --short, --quick: {','.join(QUICK_ROWS)}.")
+@click.option("--iters", type=click.IntRange(min=1),
+              help=f"Iterations per row (default: colporf's; --short: {SHORT_ITERS}; --quick: {QUICK_ITERS}).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="torch CPU threads; more threads than free cores makes colporf ~10x slower.")
-@click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations.")
+@click.option("--short", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {SHORT_ITERS} iterations.")
+@click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations, on the stand-in.")
 @click.option("--rerun", is_flag=True, help="Ignore cached colporf runs.")
 @click.option("--json-out", type=click.Path(path_type=Path), help="Also write the results here.")
-def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threads: int, quick: bool,
+def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threads: int, short: bool, quick: bool,
          rerun: bool, json_out: Path | None) -> None:
     """DTU scan65: COLMAP, BA baselines and colporf rows against the calibration (mean errors)."""
     import torch
@@ -334,19 +394,21 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
 
     setup_logging(quiet=False, verbose=False)
     torch.set_num_threads(threads)
-    keys = list(QUICK_ROWS if quick else ROWS) if rows_arg is None else \
+    keys = list(QUICK_ROWS if quick or short else ROWS) if rows_arg is None else \
         [] if rows_arg == "none" else [k.strip() for k in rows_arg.split(",")]
     if bad := [k for k in keys if k not in ROWS]:
         raise click.BadParameter(f"unknown rows {bad}; choose from {list(ROWS)}", param_hint="--rows")
-    iters = iters or (QUICK_ITERS if quick else confs["default"]().iters)
-    mode = f"{'QUICK' if quick else 'full'} mode: rows {','.join(keys) or 'none'} at {iters} iterations each"
+    iters = iters or (QUICK_ITERS if quick else SHORT_ITERS if short else confs["default"]().iters)
+    data = write_standin(work / "standin") if quick else DATA
+    mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode: rows {','.join(keys) or 'none'} at {iters} iterations each"
     click.echo(f"== {mode} (colporf default {confs['default']().iters}; short budgets are not converged)")
 
     t0 = time.perf_counter()
-    sfm_timing = build_sfm(work, DATA / "images")
+    sfm_timing = build_sfm(work, data / "images")
     click.echo(f"SfM: {time.perf_counter() - t0:.1f} s this run; build timings {sfm_timing}")
-    sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(DATA / "cameras_800x600.npz", half=False)
-    gt_rec = build_gt(work, gt_cal)
+    sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(data / "cameras_800x600.npz", half=False,
+                                                                 names=image_names(data))
+    gt_rec = build_gt(work, gt_cal, image_size(data))
     gt_cam = next(iter(gt_rec.cameras.values()))
     t1 = time.perf_counter()
     check = sampson_check(work / "database.db", gt_rec, gt_cal, np.arange(-1.0, 2.01, 0.25))
@@ -355,7 +417,8 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
                f"npz pp, {check['median_px_shift_0.5']:.4f} px with +0.5 px, best {check['median_px_best']:.4f} px "
                f"at (dx, dy) = {check['best_shift_px']}, quadratic-fit minimum {np.round(check['fit_min_shift_px'], 2)}")
 
-    starts = make_starts(work, sfm, gt_cam, load_cameras(DATA / "cameras_linear_init.npz", half=True))
+    starts = make_starts(work, data, sfm, gt_cam, load_cameras(data / "cameras_linear_init.npz", half=True,
+                                                                names=image_names(data)))
     makers = {"SfM": lambda: sfm, "BA (intrinsics refined)": lambda: bundle_adjust(sfm, True),
               "BA (GT intrinsics fixed)": lambda: bundle_adjust(with_camera(sfm, gt_cam), False),
               "linear init": lambda: read_model(starts["linear_gtK"][0])}
@@ -373,7 +436,7 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
     for key in keys:
         click.echo(f"== {ROWS[key].label}, {iters} iterations")
         try:
-            r = run_row(key, iters, device, work, starts, gt_rec, rerun)
+            r = run_row(key, iters, device, work, data, starts, gt_rec, rerun)
         except ColporfError as e:
             raise click.ClickException(f"row {key}: {e}") from None
         records.append(r)
@@ -382,9 +445,11 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
                       "wall_s": r["wall_s"], "iters": r["iters"], "to_0.2_s": hit and hit["wall_s"]})
         if r["trajectory"]:
             click.echo(f"   trajectory end {r['trajectory'][-1]['rotation_deg']:.4f} deg, final model "
-                       f"{r['rotation_deg']['mean']:.4f} deg (should agree); {r['per_iteration_ms']:.0f} ms/iter")
+                       f"{r['rotation_deg']['mean']:.4f} deg (they agree unless the gate refused the joint stage);"
+                       f" {r['per_iteration_ms']:.0f} ms/iter")
 
-    click.echo(f"\nDTU scan65, {sfm.num_reg_images()}/49 images registered; {mode}")
+    click.echo(f"\n{'stand-in' if quick else 'DTU scan65'}, {sfm.num_reg_images()}/{len(gt_cal)} images registered;"
+               f" {mode}")
     click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s} {'to 0.2 deg s':>12s}")
     for t in table:
         to = t.get("to_0.2_s")

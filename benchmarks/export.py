@@ -3,6 +3,7 @@
 
     python benchmarks/export.py                         # tank and mouse, the captures' own models
     python benchmarks/export.py --model-root runs/real  # the refined models benchmarks/real.py wrote
+    python benchmarks/export.py --quick --out /tmp/exp  # the bundled scene (seconds)
 
 Each export runs as its own process (wall time, peak RSS of the child). The transforms.json exports
 are read back with tests/test_export.py's readers and the model's 3D points projected through them
@@ -39,12 +40,14 @@ def size_mb(path: Path) -> float:
 @click.option("--model-root", type=click.Path(path_type=Path),
               help="Folder with one refined model per capture (benchmarks/real.py's output); default: the captures' own sparse/0.")
 @click.option("--out", type=click.Path(path_type=Path), default=ROOT / "runs" / "export", show_default=True)
-def main(captures: str, model_root: Path | None, out: Path) -> None:
+@click.option("--quick", is_flag=True, help="Only the bundled scene (examples/scene), its own model.")
+def main(captures: str, model_root: Path | None, out: Path, quick: bool) -> None:
     colporf = str(Path(sys.executable).with_name("colporf"))
     rows = []
-    for name in captures.split(","):
-        model = model_root / name if model_root else REAL / name / "sparse" / "0"
-        images = REAL / name / "images"
+    for name in ["bundled"] if quick else captures.split(","):
+        project = ROOT / "examples" / "scene" if name == "bundled" else REAL / name
+        model = model_root / name if model_root else project / "sparse" / "0"
+        images = project / "images"
         rec = pycolmap.Reconstruction(str(model))
         for fmt, extra in FORMATS:
             dst = out / name / (fmt + "".join(extra).replace("--", "-"))

@@ -4,6 +4,7 @@
     python benchmarks/fuzz.py                       # every case; random mutations with seeds 0..6
     python benchmarks/fuzz.py --seeds 3 --workers 2 --only model,database
     python benchmarks/fuzz.py --table runs/fuzz/outcomes.jsonl   # the table of a finished run
+    python benchmarks/fuzz.py --quick --out /tmp/fuzz            # one case per class (seconds)
 
 The cases and the judge are `tests/fuzzing.py` (the test suite runs a fixed sample of them): each
 mutates a fresh copy of the bundled project, runs `colporf refine` with a 2-iteration budget as a
@@ -57,12 +58,16 @@ def table(rows: list[dict]) -> str:
 @click.option("--timeout", default=300.0, show_default=True, help="Seconds before a case counts as a hang.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=ROOT / "runs" / "fuzz", show_default=True)
 @click.option("--table", "table_of", type=click.Path(path_type=Path, exists=True), help="Only print the table of a run.")
-def main(seeds: int, workers: int, only: str, timeout: float, out_dir: Path, table_of: Path | None) -> None:
+@click.option("--quick", is_flag=True, help="The first case of each class, one seed (benchmarks/quick.py).")
+def main(seeds: int, workers: int, only: str, timeout: float, out_dir: Path, table_of: Path | None,
+         quick: bool) -> None:
     if table_of:
         click.echo(table([json.loads(ln) for ln in table_of.read_text().splitlines() if ln.strip()]))
         return
     classes = set(only.split(","))
     jobs = [(c, s) for c in all_cases() if c.cls in classes for s in (range(seeds) if c.random else [0])]
+    if quick:
+        jobs = [next(j for j in jobs if j[0].cls == cls) for cls in CLASSES if cls in classes]
     out_dir.mkdir(parents=True, exist_ok=True)
     log = out_dir / "outcomes.jsonl"
     log.write_text("")

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Mesh silhouettes against the DTU scan65 object masks (issue 9): IoU per view.
 
-    python benchmarks/mesh_dtu.py RUN_DIR [--resolution 256]
+    python benchmarks/mesh_dtu.py RUN_DIR [--resolution 256] [--masks DIR]
 
 RUN_DIR is the output of a ``colporf refine`` of scan65 (e.g. a run of benchmarks/curves.py or
 benchmarks/dtu.py). ``colporf mesh`` is run on it (unless RUN_DIR/mesh.ply exists), the mesh is
@@ -30,7 +30,9 @@ MASKS = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65" /
 @click.command()
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--resolution", type=int, default=256, show_default=True)
-def main(run_dir: Path, resolution: int) -> None:
+@click.option("--masks", type=click.Path(path_type=Path, exists=True, file_okay=False), default=MASKS,
+              help="NNN.png per view NNNNNN.* (default: scan65's; benchmarks/dtu.py --quick writes a stand-in's).")
+def main(run_dir: Path, resolution: int, masks: Path) -> None:
     if not (run_dir / MESH_FILE).is_file():
         out = write_mesh(run_dir, resolution)
         click.echo(f"mesh: {out.vertices} vertices, {out.triangles} triangles in {out.seconds:.1f} s")
@@ -40,7 +42,7 @@ def main(run_dir: Path, resolution: int) -> None:
     ious = {}
     for image in sorted(rec.images.values(), key=lambda im: im.name):
         cam = rec.cameras[image.camera_id]
-        mask = cv2.imread(str(MASKS / f"{int(Path(image.name).stem):03d}.png"), cv2.IMREAD_GRAYSCALE)
+        mask = cv2.imread(str(masks / f"{int(Path(image.name).stem):03d}.png"), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             continue
         uv, z = project(image, cam, verts)

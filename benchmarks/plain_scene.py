@@ -4,6 +4,7 @@ geometry plus three thin rods, with faint low-frequency texture on the objects a
 background, rendered by examples/make_scene.py's ray tracer, with COLMAP SfM run on it.
 
     python benchmarks/plain_scene.py [OUT]      # default /tmp/colporf-plain
+    python benchmarks/plain_scene.py --quick /tmp/pq   # one ray per pixel (4x faster render, noisier)
 
 Writes OUT/{images, gt, sparse/0, database.db} like examples/scene.
 """
@@ -58,9 +59,10 @@ def textures(rng: np.random.Generator) -> tuple:
 
 @click.command()
 @click.argument("out", type=click.Path(path_type=Path), default=Path("/tmp/colporf-plain"))
-def main(out: Path) -> None:
+@click.option("--quick", is_flag=True, help="One ray per pixel instead of 2x2 (benchmarks/quick.py).")
+def main(out: Path, quick: bool) -> None:
     ms.trace = trace
-    ms.W, ms.H, ms.S = 640, 480, 2  # twice the bundled scene's size: at 320 x 240 SfM cannot register it
+    ms.W, ms.H, ms.S = 640, 480, 1 if quick else 2  # twice the bundled size: at 320 x 240 SfM cannot register it
     ms.FX = ms.FY = 600.0
     ms.CX, ms.CY = ms.W / 2 + 3.0, ms.H / 2 - 2.0
     ms.K = np.array([[ms.FX, 0, ms.CX], [0, ms.FY, ms.CY], [0, 0, 1.0]])

@@ -5,6 +5,7 @@ camera layout, on synthetic captures rendered by examples/make_scene.py's ray tr
     python benchmarks/scale.py                                   # the whole table (long)
     python benchmarks/scale.py --sizes 1920x1080 --counts 50 --layouts single
     python benchmarks/scale.py --feature-stage --counts 50,100,200  # feature-stage time vs verified pairs
+    python benchmarks/scale.py --quick                           # one small capture (seconds)
 
 Captures: N views on two rings around the bundled scene's objects, rendered at 480 px wide and
 upsampled (bicubic) to the target size, written as JPEG; one PINHOLE camera, or one identical
@@ -168,8 +169,11 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
 @click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Keep the captures here.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
+@click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image.")
 def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path | None,
-         overrides: tuple[str, ...]) -> None:
+         overrides: tuple[str, ...], quick: bool) -> None:
+    if quick:
+        sizes, counts, layouts = "640x480", "12", "per-image"
     colporf_bin = str(Path(sys.executable).with_name("colporf"))
     tmp = Path(tempfile.mkdtemp(prefix="colporf-scale-", dir=work))
     renders: dict = {}

@@ -3,7 +3,7 @@
 paper-faithful one on the same machine, time to the accuracy bar, peak memory.
 
     python benchmarks/speed.py                  # bundled scene, CPU or CUDA (auto)
-    python benchmarks/speed.py --quick          # fewer timed iterations, paper preset stopped early
+    python benchmarks/speed.py --quick          # 1 timed iteration, 20-iteration runs (it cannot rot; not a measure)
 
 1. Cost: full training iterations (rays, render, losses, backward, Adam) after a warm-up, all grid
    levels on (the most expensive phase), for the ``default`` preset (dense grids to 128^3), the
@@ -103,7 +103,7 @@ def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, 
 @click.option("--warmup", type=click.IntRange(min=0), default=3, show_default=True)
 @click.option("--paper-iters", type=click.IntRange(min=1), default=300, show_default=True,
               help="Budget of the paper preset's time-to-bar run.")
-@click.option("--quick", is_flag=True, help="--iters 5 --warmup 1 --paper-iters 60.")
+@click.option("--quick", is_flag=True, help="--iters 1 --warmup 1 --paper-iters 2, the other runs 20 iterations.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--cost-only", is_flag=True, help="Only the per-iteration cost (no time-to-bar runs).")
 @click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads (default: torch's).")
@@ -115,7 +115,7 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
     if threads:
         torch.set_num_threads(threads)
     if quick:
-        iters, warmup, paper_iters = 5, 1, 60
+        iters, warmup, paper_iters = 1, 1, 2
     dev = pick_device(device)
     work = Path(tempfile.mkdtemp(prefix="colporf-speed-"))
     try:
@@ -143,12 +143,12 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
         runs = []
         conf = confs["default"]()
         conf.device = device
+        conf.iters = 20 if quick else conf.iters
         runs.append(("default command", 0.1 * start, conf))
         for name in ("default", "paper"):
             conf = confs[name]()
             conf.device, conf.features.densify, conf.features.bundle_adjust = device, False, False
-            if name == "paper":
-                conf.iters = paper_iters
+            conf.iters = paper_iters if name == "paper" else 20 if quick else conf.iters
             runs.append((f"joint only, {name} preset", 0.5 * start, conf))
         click.echo(f"\ntime to the bar, bundled scene perturbed by {PERTURB[0]} deg (start {start:.3f} deg):")
         for label, bar, conf in runs:

@@ -3,6 +3,7 @@
 
     python benchmarks/stops.py                       # the bundled scene
     python benchmarks/stops.py --capture tank --stages 2 --signals SIGTERM   # a real capture's BA
+    python benchmarks/stops.py --quick               # the bundled scene's first stage, SIGINT (seconds)
 
 For each stage a fresh run is started (with -v, so its log shows where it is), the signal is sent
 as soon as the log line that opens the stage appears, and the time from the signal to the exit is
@@ -43,7 +44,10 @@ def folder_size(path: Path) -> int:
 @click.option("--capture", default="", help="A real capture of benchmarks/real.py (default: the bundled scene).")
 @click.option("--signals", default="SIGINT,SIGTERM", show_default=True)
 @click.option("--stages", default="", help="Comma list of stage numbers (1-4) to run; default all.")
-def main(capture: str, signals: str, stages: str) -> None:
+@click.option("--quick", is_flag=True, help="--stages 1 --signals SIGINT.")
+def main(capture: str, signals: str, stages: str, quick: bool) -> None:
+    if quick:
+        stages, signals = "1", "SIGINT"
     if capture:
         model, images, database = (REAL / p for p in CAPTURES[capture])
     else:

@@ -27,6 +27,8 @@ class PoseConfig:
     lr: float = 5e-3  # Adam learning rate of the pose parameters, cosine-decayed (paper: 5e-4, constant)
     average: float = 0.2  # the result is the mean residual over this final fraction of the iterations
     # (iterate averaging: Adam's step-to-step jitter averages out; 0 = the last iterate)
+    precondition: bool = False  # CamP-style: residual directions scaled to equal effect on the projections
+    precondition_pad: float = 0.1  # its padding, relative to the mean eigenvalue (bounds weak directions)
     start: float = 0.2  # fraction of the iterations before poses move: photometric gradients of the
     # initial sphere are noise (rendering-only runs from the start diverge: 45 deg on the bundled scene)
 
@@ -105,6 +107,10 @@ class RenderConfig:
     samples: int = 48  # stratified samples inside the unit sphere
     samples_outside: int = 16  # samples outside it, uniform in inverse depth (contracted region)
     importance: int = 0  # extra samples per ray drawn from the field's weights (NeuS up-sampling)
+    track_rays: float = 0.0  # share of each image's rays cast at its triangulated points' pixels
+    surface_samples: int = 0  # extra samples per ray at the surface: around the point's depth on a
+    # track ray, from the field's weights on the others (as ``importance``)
+    surface_band: float = 0.05  # half-width of the track rays' surface samples, normalised units
     far: float = 100.0  # farthest sample, in normalised units
     eikonal_points: int = 1024  # points for the eikonal term per iteration
     fd_eps: float = 2e-3  # finite-difference step for SDF gradients (contracted units)
@@ -115,6 +121,7 @@ class LossConfig:
     colour: float = 1.0  # L1 colour weight
     eikonal: float = 0.1  # eikonal weight (paper: 0.1)
     epipolar: float = 0.1  # epipolar weight (paper: 0.1); 0 disables the term
+    surface: float = 0.0  # weight of |SDF| at the track rays' triangulated points (Geo-NeuS); field only
     threshold: float = 20.0  # Sampson inlier threshold in pixels (paper: 20)
     pairs: int = 128  # image pairs per iteration (paper: 20; more is cheap and steadies PoRF)
     matches: int = 256  # matches drawn per pair, with replacement (paper: up to 5000)
@@ -188,7 +195,7 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "iters": (1, INF), "seed": (0, 2**63 - 1), "holdout": (0, 0.5), "warmup": (0, INF), "log_every": (1, INF),
     "checkpoint_every": (0, INF),
     "pose.hidden": (1, 4096), "pose.layers": (0, 16), "pose.alpha": (1e-9, 1), "pose.lr": (0, 1),
-    "pose.average": (0, 1), "pose.start": (0, 0.99),
+    "pose.average": (0, 1), "pose.start": (0, 0.99), "pose.precondition_pad": (1e-6, 1e6),
     "intrinsics.max_focal": (0, 0.5), "intrinsics.max_pp": (0, 0.5), "intrinsics.max_dist": (0, 1),
     "intrinsics.prior": (0, INF), "intrinsics.lr": (0, 1), "intrinsics.start": (0, 0.99),
     "features.max_features": (1, 10**6), "features.peak_threshold": (1e-6, 1), "features.max_image_size": (16, 10**5),
@@ -204,9 +211,10 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "field.colour_layers": (1, 32), "field.colour_hidden": (1, 4096),
     "render.rays": (1, 10**6), "render.max_image_size": (0, 10**5), "render.images_per_batch": (1, 10**4),
     "render.samples": (2, 4096), "render.samples_outside": (0, 4096), "render.importance": (0, 4096),
+    "render.track_rays": (0, 1), "render.surface_samples": (0, 4096), "render.surface_band": (1e-4, 1),
     "render.far": (1.5, 1e6), "render.eikonal_points": (2, 10**7), "render.fd_eps": (1e-6, 0.1),
     "loss.colour": (0, INF), "loss.eikonal": (0, INF), "loss.epipolar": (0, INF), "loss.threshold": (1e-3, INF),
-    "loss.pairs": (1, 10**6), "loss.matches": (1, 10**6),
+    "loss.pairs": (1, 10**6), "loss.matches": (1, 10**6), "loss.surface": (0, INF),
 }
 NON_EMPTY = {"field.resolutions", "field.plane_resolutions"}
 

@@ -7,9 +7,9 @@ from torch import Tensor, nn
 
 from . import losses
 from .config import RefineConfig
-from .fields.pose import IntrinsicsResidual, make_pose_model
+from .fields.pose import IntrinsicsResidual, make_pose_model, pose_preconditioner
 from .fields.sdf import SceneField
-from .geometry import undistorted_normalised
+from .geometry import contract, undistorted_normalised
 from .render import render, sample_rays
 from .scene import Scene
 
@@ -31,6 +31,8 @@ class PoRFModel(nn.Module):
         self.scene = scene
         self.conf = conf
         self.pose = make_pose_model(scene.R0, scene.C0, conf.pose)
+        if conf.pose.precondition:
+            self.pose.precond.copy_(pose_preconditioner(scene, conf.pose.precondition_pad))
         self.intrinsics = IntrinsicsResidual(scene, conf.intrinsics)
         self.field = SceneField(conf.field)
 
@@ -65,14 +67,21 @@ class PoRFModel(nn.Module):
         return losses.epipolar(x1, x2, R[i], C[i], K[s.cam_index[i]], R[j], C[j], K[s.cam_index[j]], lc.threshold)
 
     def forward(self, gen: torch.Generator) -> dict[str, Tensor]:
-        """Loss terms of one iteration: ``colour``, ``eikonal``, ``epipolar``, ``prior``,
+        """Loss terms of one iteration: ``colour``, ``eikonal``, ``epipolar``, ``surface``, ``prior``,
         ``inlier_rate`` (monitoring only) and ``total``."""
         lc = self.conf.loss
         R, C = self.pose()
         f, c, dk = self.intrinsics()
         rays = sample_rays(self.scene, R, C, f, c, dk, self.conf.render, gen)
-        out = render(self.field, rays.origins, rays.dirs, self.conf.render, gen)
+        known = rays.point >= 0
+        X = self.scene.track_xyz[rays.point.clamp_min(0)]
+        depth = torch.where(known, ((X - rays.origins) * rays.dirs).sum(-1), float("nan")).detach()
+        out = render(self.field, rays.origins, rays.dirs, self.conf.render, gen, depth)
         terms = {"colour": losses.colour_l1(out["rgb"], rays.rgb, rays.valid)}
+        if lc.surface > 0 and known.any():  # the start model's points lie on the surface: the field only
+            terms["surface"] = self.field.sdf(contract(X[known]))[0].abs().mean()
+        else:
+            terms["surface"] = torch.zeros((), device=R.device)
         pts = out["points"].detach()
         n_eik = self.conf.render.eikonal_points
         sel = torch.randint(len(pts), (n_eik // 2,), generator=gen, device=pts.device)
@@ -86,5 +95,5 @@ class PoRFModel(nn.Module):
             terms["epipolar"] = terms["inlier_rate"] = torch.zeros((), device=R.device)
         terms["prior"] = self.intrinsics.prior()
         terms["total"] = (lc.colour * terms["colour"] + lc.eikonal * terms["eikonal"]
-                          + lc.epipolar * terms["epipolar"] + terms["prior"])
+                          + lc.epipolar * terms["epipolar"] + lc.surface * terms["surface"] + terms["prior"])
         return terms

@@ -2,8 +2,10 @@
 
 Sampling: stratified inside the unit sphere (where the object is), then uniform in inverse
 depth out to ``far``, optionally (``importance``) plus samples drawn from the current field's
-weights; every point goes through the mip-NeRF 360 contraction, so one field holds object
-and background and no masks are needed. Opacity uses the discrete NeuS form
+weights, and (``surface_samples``) samples at the surface: around the known depth on rays cast at
+a triangulated point's pixel (``track_rays``), from the field's weights on the others. Every point
+goes through the mip-NeRF 360 contraction, so one field holds object and background and no masks
+are needed. Opacity uses the discrete NeuS form
 alpha_i = max((Phi(s f_i) - Phi(s f_{i+1})) / Phi(s f_i), 0) on SDF values at the sample
 points, which needs no normals; the transmittance left after the last sample takes the
 colour of the last sample (an opaque far shell).
@@ -30,6 +32,7 @@ class RayBatch:
     rgb: Tensor  # [R x 3] target colours in [0, 1]
     image: Tensor  # [R] image index
     valid: Tensor  # [R] bool: the camera model unprojects this pixel (else it takes no part in the loss)
+    point: Tensor  # [R] the triangulated point seen at this pixel (index into scene.track_xyz), -1: none
 
 
 def camera_rays(scene: Scene, image: Tensor, uv: Tensor, R: Tensor, C: Tensor, f: Tensor, c: Tensor,
@@ -48,18 +51,28 @@ def camera_rays(scene: Scene, image: Tensor, uv: Tensor, R: Tensor, C: Tensor, f
 
 def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: Tensor,
                 conf: RenderConfig, gen: torch.Generator) -> RayBatch:
-    """``conf.rays`` random stored pixels from ``conf.images_per_batch`` random images."""
+    """``conf.rays`` stored pixels from ``conf.images_per_batch`` random images: a share
+    ``conf.track_rays`` of each image's at its triangulated points' pixels, the rest at random."""
     dev = scene.rgb.device
     n_img = min(conf.images_per_batch, scene.num_images, conf.rays)  # at least one ray per image drawn
+    per = conf.rays // n_img
     images = torch.randperm(scene.num_images, generator=gen, device=dev)[:n_img]
-    image = images.repeat_interleave(conf.rays // n_img)
+    image = images.repeat_interleave(per)
     size = scene.pix_size[image]
     pix = (torch.rand(len(image), generator=gen, device=dev) * (size[:, 0] * size[:, 1])).long()
+    point = torch.full_like(pix, -1)
+    if conf.track_rays > 0:
+        count = scene.obs_count[image]
+        track = (torch.arange(len(image), device=dev) % per < round(conf.track_rays * per)) & (count > 0)
+        obs = scene.obs_offset[image] + (torch.rand(len(image), generator=gen, device=dev) * count).long()
+        obs = torch.where(track, obs, 0)
+        pix = torch.where(track, scene.obs_pixel[obs], pix)
+        point = torch.where(track, scene.obs_point[obs], point)
     col_row = torch.stack([pix % size[:, 0], torch.div(pix, size[:, 0], rounding_mode="floor")], -1)
     uv = (col_row.float() + 0.5) * scene.pix_scale[image]  # full-resolution COLMAP coordinates
     origins, dirs, valid = camera_rays(scene, image, uv, R, C, f, c, dk)
     rgb = scene.rgb[scene.pix_offset[image] + pix].float() / 255.0
-    return RayBatch(origins, dirs, rgb, image, valid)
+    return RayBatch(origins, dirs, rgb, image, valid, point)
 
 
 def sample_depths(origins: Tensor, dirs: Tensor, conf: RenderConfig, gen: torch.Generator | None) -> Tensor:
@@ -97,6 +110,28 @@ def importance_depths(field: SceneField, origins: Tensor, dirs: Tensor, t: Tenso
                       gen: torch.Generator | None) -> Tensor:
     """``n`` more depths per ray drawn from the current field's weights on ``t`` (no gradient),
     merged with ``t``: samples gather where the surface is, as NeuS' up-sampling does."""
+    return torch.sort(torch.cat([t, weight_draws(field, origins, dirs, t, n, gen)], -1), dim=-1).values
+
+
+def surface_depths(field: SceneField, origins: Tensor, dirs: Tensor, t: Tensor, n: int, depth: Tensor,
+                   band: float, gen: torch.Generator | None) -> Tensor:
+    """``n`` more depths per ray at the surface, merged with ``t``: stratified within ``band`` of
+    ``depth`` where it is known (finite), drawn from the field's weights elsewhere."""
+    known = torch.isfinite(depth)
+    u = ((torch.arange(n, device=t.device) + 0.5) / n).expand(len(t), n)
+    if gen is not None:
+        u = u + (torch.rand(u.shape, generator=gen, device=t.device) - 0.5) / n
+    extra = (depth.nan_to_num(1.0)[:, None] + band * (2 * u - 1)).clamp_min(0.05)
+    if not known.all():
+        far = ~known
+        extra = extra.clone()
+        extra[far] = weight_draws(field, origins[far], dirs[far], t[far], n, gen)
+    return torch.sort(torch.cat([t, extra], -1), dim=-1).values
+
+
+def weight_draws(field: SceneField, origins: Tensor, dirs: Tensor, t: Tensor, n: int,
+                 gen: torch.Generator | None) -> Tensor:
+    """``n`` depths per ray [R x n] drawn from the current field's NeuS weights on ``t`` (no gradient)."""
     with torch.no_grad():
         y = contract(origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
         w, _ = neus_weights(field.sdf(y)[0].view(t.shape), field.inv_s())
@@ -111,12 +146,12 @@ def importance_depths(field: SceneField, origins: Tensor, dirs: Tensor, t: Tenso
         c0, c1 = cdf.gather(1, idx - 1), cdf.gather(1, idx)
         t0, t1 = t.gather(1, idx - 1), t.gather(1, idx)
         frac = ((u - c0) / (c1 - c0).clamp_min(1e-9)).clamp(0, 1)
-        return torch.sort(torch.cat([t, t0 + frac * (t1 - t0)], -1), dim=-1).values
+        return t0 + frac * (t1 - t0)
 
 
 def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
-           gen: torch.Generator | None = None) -> dict[str, Tensor]:
-    """Volume-render rays.
+           gen: torch.Generator | None = None, depth: Tensor | None = None) -> dict[str, Tensor]:
+    """Volume-render rays; ``depth`` [R] (NaN: unknown) places ``conf.surface_samples``.
 
     Returns ``rgb`` [R x 3], ``weights`` [R x S], ``depth`` [R] (normalised units) and
     ``points`` [R*S x 3] (contracted sample positions, for the eikonal term).
@@ -126,6 +161,10 @@ def render(field: SceneField, origins: Tensor, dirs: Tensor, conf: RenderConfig,
     t = sample_depths(origins.detach(), dirs.detach(), conf, gen)  # [R x S+1]
     if conf.importance:
         t = importance_depths(field, origins, dirs, t, conf.importance, gen)
+    if conf.surface_samples:
+        known = torch.full_like(origins[:, 0], float("nan")) if depth is None else depth.detach()
+        t = surface_depths(field, origins.detach(), dirs.detach(), t, conf.surface_samples, known,
+                           conf.surface_band, gen)
     n_rays, n_pts = t.shape
     y = contract(origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
     sdf, feat = field.sdf(y)

@@ -65,7 +65,9 @@ class Scene:
     ``focal_swap``, ``pp_turn`` and ``dist_turn``, so they stay the group's camera turned).
     Pixels are uint8 and unprojected when sampled (``unproject``, on the CPU); matched keypoints
     are unprojected once. Matches index the flat keypoint table: ``match_a``/``match_b`` [M], grouped by pair
-    (``pair_i``/``pair_j`` image indices, ``pair_offset``/``pair_count``).
+    (``pair_i``/``pair_j`` image indices, ``pair_offset``/``pair_count``). The start model's triangulated
+    points (``track_xyz``) and their observations, grouped by image (``obs_offset``/``obs_count``), give
+    rays whose surface depth is known (``render.track_rays``).
     """
 
     image_ids: list[int]
@@ -99,6 +101,11 @@ class Scene:
     pair_j: Tensor
     pair_offset: Tensor
     pair_count: Tensor
+    track_xyz: Tensor  # [T x 3] normalised
+    obs_point: Tensor  # [O] index into track_xyz
+    obs_pixel: Tensor  # [O] stored-pixel index within its image (row-major)
+    obs_offset: Tensor  # [N]
+    obs_count: Tensor  # [N]
 
     @property
     def num_images(self) -> int:
@@ -177,6 +184,8 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         raise ColporfError("no verified matches are left inside the region the camera models can unproject")
     counts_np = np.array(counts)
     logger.debug("scene: %d keypoints, %d matches in %d pairs", len(uv_all), counts_np.sum(), len(counts))
+    tracks = track_observations(rec, image_ids, images)
+    obs_count = np.array([len(p) for _, p in tracks[1]])
     return Scene(
         image_ids=list(image_ids),
         names=list(names),
@@ -209,4 +218,30 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         pair_j=torch.as_tensor(pj),
         pair_offset=torch.as_tensor(np.concatenate([[0], np.cumsum(counts_np)[:-1]])),
         pair_count=torch.as_tensor(counts_np),
+        track_xyz=_f32(norm.to_norm(tracks[0]).reshape(-1, 3)),
+        obs_point=torch.as_tensor(np.concatenate([q for q, _ in tracks[1]]).astype(np.int64)),
+        obs_pixel=torch.as_tensor(np.concatenate([p for _, p in tracks[1]]).astype(np.int64)),
+        obs_offset=torch.as_tensor(np.concatenate([[0], np.cumsum(obs_count)[:-1]]).astype(np.int64)),
+        obs_count=torch.as_tensor(obs_count),
     )
+
+
+def track_observations(rec: pycolmap.Reconstruction, image_ids: list[int], images: ImageStore,
+                       max_error: float = 2.0) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """The model's points seen in >= 2 images within ``max_error`` px, and per image (in order) the
+    (point index, stored-pixel index) of its observations of them: the pixels whose surface depth
+    the start model already knows."""
+    ids = [pid for pid, p in rec.points3D.items() if p.track.length() >= 2 and p.error <= max_error]
+    index = {pid: k for k, pid in enumerate(ids)}
+    xyz = np.array([rec.points3D[pid].xyz for pid in ids]).reshape(-1, 3)
+    per_image = []
+    for k, image_id in enumerate(image_ids):
+        obs = [(index[p2d.point3D_id], p2d.xy) for p2d in rec.images[image_id].points2D
+               if p2d.has_point3D() and p2d.point3D_id in index]
+        point = np.array([q for q, _ in obs], np.int64)
+        uv = np.array([xy for _, xy in obs], np.float64).reshape(-1, 2)
+        w, h = images.sizes[k]
+        col_row = np.floor(uv / images.scale[k]).astype(np.int64)
+        inside = (col_row[:, 0] >= 0) & (col_row[:, 0] < w) & (col_row[:, 1] >= 0) & (col_row[:, 1] < h)
+        per_image.append((point[inside], col_row[inside, 1] * w + col_row[inside, 0]))
+    return xyz, per_image

@@ -10,7 +10,7 @@ from colporf.cameras import distortion_turn, turn_rotation, turned
 from colporf.colmap_io import pinhole_params
 from colporf.config import IntrinsicsConfig, PoseConfig
 from colporf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
-from colporf.geometry import so3_exp
+from colporf.geometry import so3_exp, so3_log_np
 from colporf.scene import fit_normalisation
 from colporf.writer import refined_camera
 
@@ -124,3 +124,82 @@ def test_a_turned_member_stays_its_group_camera_turned():
     refined = [refined_camera(cam, f[k], c[k], dk[k]) for k, cam in enumerate(cams)]
     assert np.abs(np.array(refined[0].params) - native.params).max() > 1e-3  # it did move
     assert np.abs(np.array(turned(refined[0], 1).params) - refined[1].params).max() < 1e-4
+
+
+def bundled_scene(tmp_path):
+    from pathlib import Path
+
+    from colporf.colmap_io import read_model
+    from colporf.config import RefineConfig
+    from colporf.refine import load_scene
+
+    root = Path(__file__).resolve().parents[1] / "examples" / "scene"
+    return load_scene(read_model(root / "sparse" / "0"), root / "images", root / "database.db", tmp_path / "ws",
+                      RefineConfig())
+
+
+def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(tmp_path):
+    from colporf.config import RenderConfig
+    from colporf.render import sample_depths, sample_rays, surface_depths
+
+    scene = bundled_scene(tmp_path)
+    conf = RenderConfig(rays=512, images_per_batch=8, track_rays=0.5)
+    f, c = scene.f0, scene.c0
+    dk = torch.zeros(len(f), scene.dist_dim)
+    rays = sample_rays(scene, scene.R0, scene.C0, f, c, dk, conf, torch.Generator().manual_seed(0))
+    known = rays.point >= 0
+    per_image = known.view(8, -1).sum(1)
+    assert (per_image == 32).all(), per_image  # half of each image's 64 rays
+    X = scene.track_xyz[rays.point[known]]
+    o, d = rays.origins[known], rays.dirs[known]
+    t = ((X - o) * d).sum(-1)
+    miss = (X - o - t[:, None] * d).norm(dim=-1)
+    # the ray through the pixel centre passes the point within its reprojection error (<= 2 px) plus
+    # half a pixel's diagonal, at its depth
+    px = (miss / t) * scene.f0[scene.cam_index[rays.image[known]], 0]
+    assert px.max() < 2.0 + 0.75, px.max()
+    assert px.median() < 1.0
+    depth = torch.where(known, ((scene.track_xyz[rays.point.clamp_min(0)] - rays.origins) * rays.dirs).sum(-1),
+                        float("nan"))
+    t0 = sample_depths(rays.origins, rays.dirs, conf, None)
+    both = surface_depths(None, rays.origins[known], rays.dirs[known], t0[known], 16, depth[known], 0.05, None)
+    extra = both.shape[1] - t0.shape[1]
+    near = ((both - depth[known][:, None]).abs() <= 0.05 + 1e-6).sum(1)
+    assert extra == 16 and (near >= 16).all()
+
+
+def test_pose_preconditioner_equalises_the_projection_sensitivity(tmp_path):
+    from colporf.fields.pose import pose_preconditioner
+
+    scene = bundled_scene(tmp_path)
+    pad = 0.1
+    P = pose_preconditioner(scene, pad).double()
+    ident = pose_preconditioner(scene, 1e6).double()  # huge pad: s I / sqrt(pad tr/6), no reshaping
+    for i in (0, 7, 15):
+        Pi = P[i] / P[i].det().abs() ** (1 / 6)
+        Ii = ident[i] / ident[i].det().abs() ** (1 / 6)
+        assert torch.allclose(Ii, torch.eye(6, dtype=Ii.dtype), atol=1e-6)
+        assert torch.allclose(Pi, Pi.T, atol=1e-6)
+    # the preconditioned residual moves the projections about equally in every direction: the
+    # Jacobian's Gram matrix in the new coordinates has condition number <= (1 + pad) / pad; without
+    # it, far above
+    i = 3
+    s = int(scene.obs_offset[i])
+    X = scene.track_xyz[scene.obs_point[s:s + 200]].double()
+    cam = int(scene.cam_index[i])
+
+    r0 = torch.as_tensor(so3_log_np(scene.R0[i:i + 1].double().numpy()))
+
+    def condition(Pi: torch.Tensor) -> float:
+        def project(d: torch.Tensor) -> torch.Tensor:
+            d = Pi @ d
+            R = so3_exp(r0 + d[None, :3])[0]
+            x = (X - (scene.C0[i].double() + d[3:])) @ R
+            return (scene.f0[cam].double() * x[:, :2] / x[:, 2:]).reshape(-1)
+
+        J = torch.autograd.functional.jacobian(project, torch.zeros(6, dtype=torch.float64))
+        ev = torch.linalg.eigvalsh(J.T @ J)
+        return float(ev.max() / ev.min())
+
+    assert condition(P[i]) <= (1 + pad) / pad * 1.5
+    assert condition(torch.eye(6, dtype=torch.float64)) > 10 * condition(P[i])

@@ -23,6 +23,7 @@ class InitialPoseResidual(nn.Module):
         r0 = torch.as_tensor(so3_log_np(R0.double().cpu().numpy()), dtype=torch.float32, device=R0.device)
         self.register_buffer("r0", r0)
         self.register_buffer("t0", C0.clone())
+        self.register_buffer("precond", torch.eye(6, device=R0.device).expand(len(R0), 6, 6).clone())
 
     def residual(self) -> Tensor:
         """[N x 6] (dr, dt)."""
@@ -33,7 +34,9 @@ class InitialPoseResidual(nn.Module):
         return self.compose(self.residual())
 
     def compose(self, d: Tensor) -> tuple[Tensor, Tensor]:
-        """The poses of residual ``d`` [N x 6] (additive: an average of residuals is a pose)."""
+        """The poses of residual ``d`` [N x 6] (additive and linear: an average of residuals is a
+        pose), through each frame's preconditioner (identity unless :func:`pose_preconditioner`)."""
+        d = torch.einsum("nij,nj->ni", self.precond, d)
         return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
 
 
@@ -76,6 +79,47 @@ class PerFramePose(InitialPoseResidual):
 
 def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResidual:
     return {"porf": PoseResidualField, "per-frame": PerFramePose}[conf.model](R0, C0, conf)
+
+
+def pose_preconditioner(scene: "Scene", pad: float, max_points: int = 256) -> Tensor:
+    """CamP-style (Park et al. 2023) preconditioners [N x 6 x 6] of the pose residuals: each frame's
+    6 residual directions rescaled so that a unit step moves its triangulated points' projections
+    equally, whatever the direction (rotation is ~100x as sensitive as translation, and motion along
+    the optical axis barely shows): P = s (J^T J / n + pad * tr/6 I)^(-1/2), J the pinhole
+    projection's Jacobian at the start poses. The scale s (the frames' RMS sensitivity per unit
+    step, unpreconditioned) keeps the learning rate's meaning. Frames with < 3 points keep s I."""
+    n = scene.num_images
+    r0 = torch.as_tensor(so3_log_np(scene.R0.double().cpu().numpy()), dtype=torch.float64)
+    C0, f0, c0 = (t.double().cpu() for t in (scene.C0, scene.f0, scene.c0))
+    xyz = scene.track_xyz.double().cpu()
+    gen = torch.Generator().manual_seed(0)
+    sigma = torch.zeros(n, 6, 6, dtype=torch.float64)
+    seen = torch.zeros(n, dtype=torch.bool)
+    for i in range(n):
+        start, count = int(scene.obs_offset[i]), int(scene.obs_count[i])
+        if count < 3:
+            continue
+        pick = torch.randperm(count, generator=gen)[:max_points] + start
+        X = xyz[scene.obs_point[pick].cpu()]
+        cam = int(scene.cam_index[i])
+
+        def project(d: Tensor, X: Tensor = X, i: int = i, cam: int = cam) -> Tensor:
+            R = so3_exp(r0[i:i + 1] + d[None, :3])[0]
+            x = (X - (C0[i] + d[3:])) @ R  # camera coordinates: R^T (X - C)
+            return (f0[cam] * x[:, :2] / x[:, 2:].clamp_min(1e-6) + c0[cam]).reshape(-1)
+
+        J = torch.autograd.functional.jacobian(project, torch.zeros(6, dtype=torch.float64))
+        sigma[i] = J.T @ J / len(pick)
+        seen[i] = True
+    if not seen.any():
+        return torch.eye(6).expand(n, 6, 6).clone().to(scene.C0.device)
+    trace = torch.diagonal(sigma, dim1=1, dim2=2).sum(-1)
+    s = float((trace[seen] / 6).mean().sqrt())
+    out = torch.eye(6, dtype=torch.float64).expand(n, 6, 6).clone()
+    e, V = torch.linalg.eigh(sigma[seen] + pad * (trace[seen] / 6)[:, None, None] * torch.eye(6, dtype=torch.float64))
+    out *= s
+    out[seen] = s * V @ torch.diag_embed(e.clamp_min(1e-12).rsqrt()) @ V.transpose(1, 2)
+    return out.float().to(scene.C0.device)
 
 
 class IntrinsicsResidual(nn.Module):
