@@ -43,10 +43,12 @@ PERTURB = (1.0, 0.01, 0)  # deg, fraction of the camera spread, seed: as tests/c
 
 
 def field_variants() -> dict[str, RefineConfig]:
-    """The presets, and the default with the tri-plane field (4x the dense grid's finest resolution)."""
-    triplane = confs["default"]()
+    """The presets, the default with the tri-plane field (4x the dense grid's finest resolution), and
+    the default with random rays only (no track rays, surface samples or surface term: issue 9's)."""
+    triplane, random_rays = confs["default"](), confs["default"]()
     triplane.field.kind = "triplane"
-    return {"default": confs["default"](), "triplane": triplane, "paper": confs["paper"]()}
+    random_rays.render.track_rays, random_rays.render.surface_samples, random_rays.loss.surface = 0.0, 0, 0.0
+    return {"default": confs["default"](), "random": random_rays, "triplane": triplane, "paper": confs["paper"]()}
 
 
 def finest(conf: RefineConfig) -> str:
@@ -131,7 +133,8 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
                        f"{r['iters_per_s']:6.2f} it/s  ({r['rays']} rays x {r['samples']} samples){extra}")
         by = {r["preset"]: r["ms_per_iter"] for r in rows}
         click.echo(f"per-iteration cost: triplane / default {by['triplane'] / by['default']:.2f}x at 4x the finest "
-                   f"resolution; paper / default {by['paper'] / by['default']:.1f}x")
+                   f"resolution; paper / default {by['paper'] / by['default']:.1f}x; default / random rays only "
+                   f"{by['default'] / by['random']:.2f}x")
 
         if cost_only:
             return

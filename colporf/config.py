@@ -154,7 +154,9 @@ def paper() -> RefineConfig:
     """The paper-faithful configuration: NeuS MLP field, 64 + 64 importance + 32 outside samples, lr 5e-4."""
     conf = RefineConfig()
     conf.field = FieldConfig(kind="mlp", lr=5e-4)
-    conf.render = RenderConfig(samples=64, importance=64, samples_outside=32, images_per_batch=1)
+    conf.render = RenderConfig(samples=64, importance=64, samples_outside=32, images_per_batch=1, track_rays=0.0,
+                               surface_samples=0)
+    conf.loss.surface = 0.0
     conf.warmup = 500
     return conf
 

@@ -73,8 +73,8 @@ class PoRFModel(nn.Module):
         R, C = self.pose()
         f, c, dk = self.intrinsics()
         rays = sample_rays(self.scene, R, C, f, c, dk, self.conf.render, gen)
-        known = rays.point >= 0
-        X = self.scene.track_xyz[rays.point.clamp_min(0)]
+        known = rays.point >= 0  # none where the model has no points (then track rays are random ones)
+        X = self.scene.track_xyz[rays.point.clamp_min(0)] if known.any() else rays.origins
         depth = torch.where(known, ((X - rays.origins) * rays.dirs).sum(-1), float("nan")).detach()
         out = render(self.field, rays.origins, rays.dirs, self.conf.render, gen, depth)
         terms = {"colour": losses.colour_l1(out["rgb"], rays.rgb, rays.valid)}

@@ -61,7 +61,7 @@ def sample_rays(scene: Scene, R: Tensor, C: Tensor, f: Tensor, c: Tensor, dk: Te
     size = scene.pix_size[image]
     pix = (torch.rand(len(image), generator=gen, device=dev) * (size[:, 0] * size[:, 1])).long()
     point = torch.full_like(pix, -1)
-    if conf.track_rays > 0:
+    if conf.track_rays > 0 and len(scene.obs_point):  # a model without points: random rays only
         count = scene.obs_count[image]
         track = (torch.arange(len(image), device=dev) % per < round(conf.track_rays * per)) & (count > 0)
         obs = scene.obs_offset[image] + (torch.rand(len(image), generator=gen, device=dev) * count).long()

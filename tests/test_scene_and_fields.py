@@ -4,6 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pycolmap
+import pytest
 import torch
 
 from colporf.cameras import distortion_turn, turn_rotation, turned
@@ -126,7 +127,9 @@ def test_a_turned_member_stays_its_group_camera_turned():
     assert np.abs(np.array(turned(refined[0], 1).params) - refined[1].params).max() < 1e-4
 
 
-def bundled_scene(tmp_path):
+@pytest.fixture(scope="module")
+def bundled_scene(tmp_path_factory: pytest.TempPathFactory):
+    """The bundled scene's tensors, as the joint stage gets them (no feature stage)."""
     from pathlib import Path
 
     from colporf.colmap_io import read_model
@@ -134,15 +137,15 @@ def bundled_scene(tmp_path):
     from colporf.refine import load_scene
 
     root = Path(__file__).resolve().parents[1] / "examples" / "scene"
-    return load_scene(read_model(root / "sparse" / "0"), root / "images", root / "database.db", tmp_path / "ws",
-                      RefineConfig())
+    return load_scene(read_model(root / "sparse" / "0"), root / "images", root / "database.db",
+                      tmp_path_factory.mktemp("ws"), RefineConfig())
 
 
-def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(tmp_path):
+def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(bundled_scene):
     from colporf.config import RenderConfig
     from colporf.render import sample_depths, sample_rays, surface_depths
 
-    scene = bundled_scene(tmp_path)
+    scene = bundled_scene
     conf = RenderConfig(rays=512, images_per_batch=8, track_rays=0.5)
     f, c = scene.f0, scene.c0
     dk = torch.zeros(len(f), scene.dist_dim)
@@ -168,10 +171,10 @@ def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(tmp
     assert extra == 16 and (near >= 16).all()
 
 
-def test_pose_preconditioner_equalises_the_projection_sensitivity(tmp_path):
+def test_pose_preconditioner_equalises_the_projection_sensitivity(bundled_scene):
     from colporf.fields.pose import pose_preconditioner
 
-    scene = bundled_scene(tmp_path)
+    scene = bundled_scene
     pad = 0.1
     P = pose_preconditioner(scene, pad).double()
     ident = pose_preconditioner(scene, 1e6).double()  # huge pad: s I / sqrt(pad tr/6), no reshaping

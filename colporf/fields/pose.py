@@ -83,11 +83,13 @@ def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResi
 
 def pose_preconditioner(scene: "Scene", pad: float, max_points: int = 256) -> Tensor:
     """CamP-style (Park et al. 2023) preconditioners [N x 6 x 6] of the pose residuals: each frame's
-    6 residual directions rescaled so that a unit step moves its triangulated points' projections
-    equally, whatever the direction (rotation is ~100x as sensitive as translation, and motion along
-    the optical axis barely shows): P = s (J^T J / n + pad * tr/6 I)^(-1/2), J the pinhole
-    projection's Jacobian at the start poses. The scale s (the frames' RMS sensitivity per unit
-    step, unpreconditioned) keeps the learning rate's meaning. Frames with < 3 points keep s I."""
+    6 residual directions mixed and rescaled so that a unit step moves its triangulated points'
+    projections about equally, whatever the direction (a rotation about an image axis and a
+    translation along the other are nearly the same motion, and motion along the optical axis
+    barely shows): P = s (J^T J / n + pad * tr/6 I)^(-1/2), J the pinhole projection's Jacobian at
+    the start poses, ``pad`` bounding how far a weak direction is amplified. The scale s (the
+    frames' RMS sensitivity per unit step, unpreconditioned) keeps the learning rate's meaning.
+    Frames with < 3 points get s I."""
     n = scene.num_images
     r0 = torch.as_tensor(so3_log_np(scene.R0.double().cpu().numpy()), dtype=torch.float64)
     C0, f0, c0 = (t.double().cpu() for t in (scene.C0, scene.f0, scene.c0))
@@ -115,9 +117,9 @@ def pose_preconditioner(scene: "Scene", pad: float, max_points: int = 256) -> Te
         return torch.eye(6).expand(n, 6, 6).clone().to(scene.C0.device)
     trace = torch.diagonal(sigma, dim1=1, dim2=2).sum(-1)
     s = float((trace[seen] / 6).mean().sqrt())
-    out = torch.eye(6, dtype=torch.float64).expand(n, 6, 6).clone()
-    e, V = torch.linalg.eigh(sigma[seen] + pad * (trace[seen] / 6)[:, None, None] * torch.eye(6, dtype=torch.float64))
-    out *= s
+    eye = torch.eye(6, dtype=torch.float64)
+    e, V = torch.linalg.eigh(sigma[seen] + pad * (trace[seen] / 6)[:, None, None] * eye)
+    out = s * eye.expand(n, 6, 6).clone()
     out[seen] = s * V @ torch.diag_embed(e.clamp_min(1e-12).rsqrt()) @ V.transpose(1, 2)
     return out.float().to(scene.C0.device)
 
