@@ -40,10 +40,6 @@ LIBRARIES = {"trajectory.py": "dtu.py, curves.py", "timing.py": "export.py, scal
              "quick.py": "this runner"}
 
 
-def scripts() -> list[str]:
-    return sorted(p.name for p in HERE.glob("*.py"))
-
-
 @click.command()
 @click.option("--only", default="", help="Comma list of scripts (default: all of QUICK).")
 @click.option("--work", type=click.Path(path_type=Path), help="Scratch folder (default: a temporary one).")

@@ -149,6 +149,12 @@ class RefineConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @property
+    def uses_tracks(self) -> bool:
+        """Whether the joint stage reads the start model's track observations (track rays or the
+        pose preconditioner); gathering them walks every keypoint of every image."""
+        return self.render.track_rays > 0 or self.pose.precondition
+
 
 def paper() -> RefineConfig:
     """The paper-faithful configuration: NeuS MLP field, 64 + 64 importance + 32 outside samples, lr 5e-4."""

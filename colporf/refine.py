@@ -349,7 +349,7 @@ def load_scene(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, w
     set_freedom(groups, image_observations(ws.rec), conf.intrinsics.mode, f.min_images, f.min_obs_focal,
                 f.min_obs_distortion)
     return build_scene(ws.rec, ids, [ws.names[i] for i in ids], images, read_matches(ws.database, ids), groups,
-                       conf.intrinsics.mode == "all")
+                       conf.intrinsics.mode == "all", conf.uses_tracks)
 
 
 def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None = None,
@@ -400,7 +400,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     t = time.perf_counter()
     matches = read_matches(feat.database, image_ids)
     scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
-                        conf.intrinsics.mode == "all").to(device)
+                        conf.intrinsics.mode == "all", conf.uses_tracks).to(device)
     model = PoRFModel(scene, conf).to(device)
     timings["before_training"] = time.perf_counter() - t0
     result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)

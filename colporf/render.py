@@ -124,7 +124,6 @@ def surface_depths(field: SceneField, origins: Tensor, dirs: Tensor, t: Tensor, 
     extra = (depth.nan_to_num(1.0)[:, None] + band * (2 * u - 1)).clamp_min(0.05)
     if not known.all():
         far = ~known
-        extra = extra.clone()
         extra[far] = weight_draws(field, origins[far], dirs[far], t[far], n, gen)
     return torch.sort(torch.cat([t, extra], -1), dim=-1).values
 

@@ -131,8 +131,10 @@ def _f32(a: np.ndarray) -> Tensor:
 
 
 def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[str], images: ImageStore,
-                matches: Matches, groups: list[CameraGroup], with_distortion: bool) -> Scene:
-    """Normalise the model and pack images, cameras and matches into tensors (float32).
+                matches: Matches, groups: list[CameraGroup], with_distortion: bool,
+                with_tracks: bool = False) -> Scene:
+    """Normalise the model and pack images, cameras and matches into tensors (float32), and with
+    ``with_tracks`` the model's track observations (else none: track rays fall back to random ones).
     ``names`` are the user's image names (``rec`` may be a workspace model)."""
     poses = [rec.images[i].cam_from_world().inverse() for i in image_ids]
     R_c2w = np.stack([p.rotation.matrix() for p in poses])
@@ -184,7 +186,9 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         raise ColporfError("no verified matches are left inside the region the camera models can unproject")
     counts_np = np.array(counts)
     logger.debug("scene: %d keypoints, %d matches in %d pairs", len(uv_all), counts_np.sum(), len(counts))
-    tracks = track_observations(rec, image_ids, images)
+    none = np.zeros(0, np.int64)
+    tracks = (track_observations(rec, image_ids, images) if with_tracks
+              else (np.zeros((0, 3)), [(none, none)] * len(image_ids)))
     obs_count = np.array([len(p) for _, p in tracks[1]])
     return Scene(
         image_ids=list(image_ids),

@@ -137,8 +137,10 @@ def bundled_scene(tmp_path_factory: pytest.TempPathFactory):
     from colporf.refine import load_scene
 
     root = Path(__file__).resolve().parents[1] / "examples" / "scene"
+    conf = RefineConfig()
+    conf.render.track_rays = 0.5  # so that the scene holds the track observations
     return load_scene(read_model(root / "sparse" / "0"), root / "images", root / "database.db",
-                      tmp_path_factory.mktemp("ws"), RefineConfig())
+                      tmp_path_factory.mktemp("ws"), conf)
 
 
 def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(bundled_scene):
