@@ -51,7 +51,7 @@ def refine_logged(conf: RefineConfig, sparse: Path, images: Path, out: Path, dat
         def snapshot(_m, _i, out) -> None:  # the trainer's no-grad pose() calls are its log points
             if not torch.is_grad_enabled():
                 f, c, _ = model.intrinsics()
-                snaps.append(tuple(x.detach().double().cpu().numpy() for x in (*out, f, c)))
+                snaps.append(tuple(x.detach().double().cpu().numpy() for x in (*model.scene.on_rigs(*out), f, c)))
 
         hook = model.pose.register_forward_hook(snapshot)
         try:

@@ -24,6 +24,7 @@ import pycolmap
 from PIL import Image as PILImage
 
 from . import logger
+from .rigs import copy_rig, rig_cameras
 
 MIN_FOCAL_TOLERANCE = 0.05  # a group's focal length may move this fraction from where it started ...
 MAX_FOCAL_TOLERANCE = 0.5  # ... or up to this much, as far as its members' fitted focal lengths spread
@@ -158,13 +159,17 @@ def physical_groups(rec: pycolmap.Reconstruction, image_ids: list[int], tags: di
     :func:`photo_tags`), camera model and image size (either orientation) agree form one group.
     The orientation most of its images have is the group's frame; the others join it turned
     (:func:`turn_direction`). The shared start is the members' median in that frame, without
-    distortion where the median's would not be invertible over the image."""
+    distortion where the median's would not be invertible over the image. The sensors of a
+    multi-camera rig are distinct cameras (and a rig cannot hold one camera twice): each stays
+    a group of its own."""
     images_of = _images_of(rec, image_ids)
+    alone = rig_cameras(rec)
     by_key: dict[tuple, list[int]] = {}
     for cam_id in sorted(images_of):
         cam = rec.cameras[cam_id]
         side = (max(cam.width, cam.height), min(cam.width, cam.height)) if can_turn(cam) else (cam.width, cam.height)
-        by_key.setdefault((cam.model_name, side, tags.get(images_of[cam_id][0], ())), []).append(cam_id)
+        key = ("rig sensor", cam_id) if cam_id in alone else (cam.model_name, side, tags.get(images_of[cam_id][0], ()))
+        by_key.setdefault(key, []).append(cam_id)
     groups = []
     for members in by_key.values():
         cams = {c: rec.cameras[c] for c in members}
@@ -245,19 +250,38 @@ def _turned_pose(pose: pycolmap.Rigid3d, turn: int) -> pycolmap.Rigid3d:
 def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolmap.Reconstruction:
     """A copy of ``rec`` (posed images and points) in which each group is one camera, for a
     bundle adjustment that shares its parameters: a turned image's keypoints and pose are turned
-    back into the group's frame. Image ids are kept; frames are trivial."""
+    back into the group's frame. Image ids are kept. Multi-camera rigs and their frames are kept
+    (their sensors are groups of one, never turned: :func:`physical_groups`; rig and frame ids may
+    change); every other image gets a frame of its own on its group camera's rig."""
     out = pycolmap.Reconstruction()
+    in_rigs = rig_cameras(rec)
     for g in groups:
         cam = pycolmap.Camera(g.camera.todict())
         cam.camera_id = g.camera_ids[0]
+        if cam.camera_id in in_rigs:
+            out.add_camera(cam)
+            continue
         out.add_camera_with_trivial_rig(cam)
         for image_id in g.image_ids:
             src = rec.images[image_id]
             turn = g.turns.get(src.camera_id, 0)
-            uv = turn_pixels(np.array([p.xy for p in src.points2D]).reshape(-1, 2), turn, (cam.width, cam.height))
-            image = pycolmap.Image(name=src.name, points2D=pycolmap.Point2DList([pycolmap.Point2D(x) for x in uv]),
-                                   camera_id=cam.camera_id, image_id=image_id)
-            out.add_image_with_trivial_frame(image, _turned_pose(src.cam_from_world(), -turn))
+            out.add_image_with_trivial_frame(_copy_image(src, cam, turn), _turned_pose(src.cam_from_world(), -turn))
+    registered = {i for g in groups for i in g.image_ids}
+    rig_ids = {}
+    for rig_id in sorted(r for r in rec.rigs if rec.rigs[r].num_sensors() > 1):
+        rig_ids[rig_id] = max(out.rigs, default=0) + 1  # clear of the trivial rigs' ids (their cameras')
+        out.add_rig(copy_rig(rec.rigs[rig_id], rig_ids[rig_id]))
+    for src_frame in rec.frames.values():
+        if src_frame.rig_id in rig_ids and src_frame.has_pose:
+            frame = pycolmap.Frame(frame_id=max(out.frames, default=0) + 1, rig_id=rig_ids[src_frame.rig_id])
+            frame.rig_from_world = src_frame.rig_from_world
+            images = [_copy_image(rec.images[d.id], out.cameras[rec.images[d.id].camera_id], 0, frame.frame_id)
+                      for d in src_frame.image_ids if d.id in registered]
+            for image in images:
+                frame.add_data_id(image.data_id)
+            out.add_frame(frame)
+            for image in images:
+                out.add_image(image)
     for point in rec.points3D.values():
         track = pycolmap.Track()
         for el in point.track.elements:
@@ -268,12 +292,28 @@ def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolm
     return out
 
 
+def _copy_image(src: pycolmap.Image, cam: pycolmap.Camera, turn: int, frame_id: int | None = None) -> pycolmap.Image:
+    """``src`` (name, id, keypoints turned by ``turn`` into ``cam``'s frame) on camera ``cam``."""
+    uv = turn_pixels(np.array([p.xy for p in src.points2D]).reshape(-1, 2), turn, (cam.width, cam.height))
+    image = pycolmap.Image(name=src.name, points2D=pycolmap.Point2DList([pycolmap.Point2D(x) for x in uv]),
+                           camera_id=cam.camera_id, image_id=src.image_id)
+    if frame_id is not None:
+        image.frame_id = frame_id
+    return image
+
+
 def apply_groups(rec: pycolmap.Reconstruction, grouped: pycolmap.Reconstruction,
                  groups: list[CameraGroup]) -> pycolmap.Reconstruction:
     """``rec`` (its layout: cameras, rigs, frames) with the poses and group intrinsics of
-    ``grouped`` (turned back for turned members), and no points (they are re-triangulated in
-    that layout)."""
+    ``grouped`` (turned back for turned members) and its rigs' sensor_from_rig (matched by
+    reference sensor), and no points (they are re-triangulated in that layout)."""
     out = pycolmap.Reconstruction(rec)
+    by_ref = {r.ref_sensor_id: r for r in grouped.rigs.values() if r.num_sensors() > 1}
+    for rig in out.rigs.values():
+        fitted = by_ref.get(rig.ref_sensor_id)
+        for sensor, sensor_from_rig in (fitted.non_ref_sensors.items() if fitted else ()):
+            if sensor_from_rig is not None:
+                rig.set_sensor_from_rig(sensor, sensor_from_rig)
     for g in groups:
         g.camera = pycolmap.Camera(grouped.cameras[g.camera_ids[0]].todict())
         for cam_id in g.camera_ids:
@@ -306,6 +346,9 @@ def onto_groups(rec: pycolmap.Reconstruction, groups: list[CameraGroup], tol: fl
                 continue
             for image_id in (i for i in g.image_ids if out.images[i].camera_id == cam_id):
                 image = out.images[image_id]
+                if len(out.frames[image.frame_id].image_ids) > 1:  # one sensor may not move its rig's frame
+                    kept += 1
+                    continue
                 obs = [(p.xy, out.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
                 found = None
                 if len(obs) >= REPOSE_MIN_INLIERS:

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from . import ColporfError, logger
 from .cameras import checked_unprojection
+from .rigs import check_rigs
 
 MODEL_FILES = ("cameras", "images", "points3D")
 VERIFIED = {
@@ -116,12 +117,7 @@ def read_model(sparse_dir: Path) -> pycolmap.Reconstruction:
     for image in rec.images.values():
         if image.has_pose and not (np.all(np.isfinite(image.cam_from_world().matrix()))):
             raise ColporfError(f"image {image.name} has a non-finite pose in {sparse_dir}")
-    for frame_id, frame in rec.frames.items():
-        if frame.has_pose and len(frame.image_ids) > 1:
-            raise ColporfError(
-                f"frame {frame_id} holds {len(frame.image_ids)} images of a multi-camera rig;"
-                " colporf refines single-camera frames only"
-            )
+    check_rigs(rec, str(sparse_dir))
     return rec
 
 

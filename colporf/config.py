@@ -60,6 +60,8 @@ class FeatureConfig:
     bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
     max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA
+    refine_rigs: bool = False  # the BA also refines each multi-camera rig's non-reference sensor_from_rig
+    # (kept only as the held-out pairs decide, like the rest of the stage); else they stay as given
     refit: bool = True  # once every stage is decided, fit the chosen feature stage again with the held-out
     # pairs' matches too (DTU scan65: 0.173 -> 0.162 deg with every pair fitted)
 

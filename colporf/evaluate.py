@@ -54,14 +54,17 @@ def evaluate_paths(model: Path, reference: Path) -> dict:
 def perturb(rec: pycolmap.Reconstruction, rotation_deg: float, centre_frac: float, seed: int) -> pycolmap.Reconstruction:
     """A copy with every pose disturbed: a random-axis rotation of exactly ``rotation_deg`` about
     the camera centre, and a random centre shift of ``centre_frac`` x the camera spread radius.
+    A multi-camera frame moves as one, about its first image's centre (its rig stays as it is).
     For robustness studies and tests; points are left as they are."""
     rng = np.random.default_rng(seed)
     out = pycolmap.Reconstruction(rec)
     centres = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
     radius = float(np.linalg.norm(centres - centres.mean(0), axis=1).mean())
+    moved: set[int] = set()
     for image in out.images.values():
-        if not image.has_pose:
+        if not image.has_pose or image.frame_id in moved:
             continue
+        moved.add(image.frame_id)
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         dR = pycolmap.Rotation3d(axis * np.radians(rotation_deg)).matrix()

@@ -30,6 +30,7 @@ from . import ColporfError, logger
 from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
                       invertible_fraction, onto_groups, photo_tags, physical_groups, regrouped, set_freedom)
 from .config import FeatureConfig
+from .rigs import scale_fixed
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, check_finite, native_stderr_to, triangulate
 
@@ -154,12 +155,16 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
     return out
 
 
-def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int) -> None:
-    """One pycolmap BA (Cauchy loss) on ``rec`` in place: poses and points, plus what ``free``
-    says for every camera not in ``constant``."""
+def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int, refine_rigs: bool) -> None:
+    """One pycolmap BA (Cauchy loss) on ``rec`` in place: frame poses and points, plus what ``free``
+    says for every camera not in ``constant``, and with ``refine_rigs`` the rigs' sensor_from_rig.
+    Gauge: where fixed rigs fix the scale (:func:`colporf.rigs.scale_fixed`), one frame's pose
+    (fixing a second camera's distance too would impose the start's scale against the rig's);
+    else COLMAP's two cameras."""
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = opts.refine_principal_point = free != "none"
     opts.refine_extra_params = free == "all"
+    opts.refine_sensor_from_rig = refine_rigs
     opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
     # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -168,7 +173,10 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
         config.add_image(image_id)
     for cam_id in constant:
         config.set_constant_cam_intrinsics(cam_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    if scale_fixed(rec) and not refine_rigs:
+        config.set_constant_rig_from_world_pose(min(rec.reg_frame_ids()))
+    else:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
 
 
@@ -188,12 +196,12 @@ def implausible(g: CameraGroup, after: pycolmap.Camera) -> str:
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
-                  log: Path) -> pycolmap.Reconstruction:
+                  log: Path, refine_rigs: bool = False) -> pycolmap.Reconstruction:
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
     ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
     and no points. A group whose parameters run away (focal length, principal point beyond its
     tolerance, or a distortion that stops being invertible) frees less (:data:`DEMOTE`) and the
-    BA is redone."""
+    BA is redone. Where rigs fix the scale, the alignment is rigid."""
     while True:
         grouped = regrouped(rec, groups)
         grouped.update_point_3d_errors()
@@ -204,7 +212,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
             steps = [(t, members) for t, members in (("focal-pp", ("focal-pp", "all")), ("all", ("all",)))
                      if any(g.free in members for g in groups)] or [("none", ())]
             for tier, members in steps:
-                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free not in members}, threads)
+                _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free not in members}, threads,
+                       refine_rigs)
         bad = [(g, why) for g in groups if g.free != "none"
                for why in [implausible(g, grouped.cameras[g.camera_ids[0]])] if why]
         if not bad:
@@ -218,7 +227,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     ids = registered_ids(rec)
     src = np.stack([out.images[i].projection_center() for i in ids])
     tgt = np.stack([rec.images[i].projection_center() for i in ids])
-    out.transform(align_centres(src, tgt, robust=False))
+    out.transform(align_centres(src, tgt, robust=False, scale=not scale_fixed(rec)))
     grouped.update_point_3d_errors()
     logger.info("bundle adjustment: mean reprojection error %.3f -> %.3f px", error_before,
                 grouped.compute_mean_reprojection_error())
@@ -286,7 +295,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     rounds = tqdm(range(conf.max_rounds), desc="bundle adjustment rounds", disable=not show_progress,
                   dynamic_ncols=True)
     for round_ in rounds:
-        posed = bundle_adjust(tri, groups, conf.threads, log)
+        posed = bundle_adjust(tri, groups, conf.threads, log, conf.refine_rigs)
         retri = triangulate(posed, database, ws.images, ws.root / "triangulation", log)
         seen, grown = observations(tri), observations(retri)
         history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})

@@ -30,7 +30,7 @@ class PoRFModel(nn.Module):
         super().__init__()
         self.scene = scene
         self.conf = conf
-        self.pose = make_pose_model(scene.R0, scene.C0, conf.pose)
+        self.pose = make_pose_model(scene.frame_R0, scene.frame_C0, conf.pose)
         if conf.pose.precondition:
             self.pose.precond.copy_(pose_preconditioner(scene, conf.pose.precondition_pad))
         self.intrinsics = IntrinsicsResidual(scene, conf.intrinsics)
@@ -42,6 +42,11 @@ class PoRFModel(nn.Module):
         if self.conf.intrinsics.mode != "none":
             groups["intrinsics"] = list(self.intrinsics.parameters())
         return groups
+
+    def camera_poses(self, d: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Every image's camera-to-world (R [N x 3 x 3], C [N x 3]): the pose field's frame poses (or
+        those of the residual ``d`` [F x 6]) through the fixed rigs (:meth:`Scene.on_rigs`)."""
+        return self.scene.on_rigs(*(self.pose() if d is None else self.pose.compose(d)))
 
     def keypoints(self, idx: Tensor, cam: Tensor, f: Tensor, c: Tensor, dk: Tensor) -> Tensor:
         """Undistorted pixel coordinates (refined pinhole) of flat keypoint indices ``idx``."""
@@ -70,7 +75,7 @@ class PoRFModel(nn.Module):
         """Loss terms of one iteration: ``colour``, ``eikonal``, ``epipolar``, ``surface``, ``prior``,
         ``inlier_rate`` (monitoring only) and ``total``."""
         lc = self.conf.loss
-        R, C = self.pose()
+        R, C = self.camera_poses()
         f, c, dk = self.intrinsics()
         rays = sample_rays(self.scene, R, C, f, c, dk, self.conf.render, gen)
         known = rays.point >= 0  # none where the model has no points (then track rays are random ones)

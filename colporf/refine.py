@@ -34,6 +34,7 @@ from .geometry import rotation_angle_deg
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .model import PoRFModel
 from .report import make_report, plot_report
+from .rigs import scale_fixed
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
 from .scene import Scene, build_scene
 from .trainer import TrainResult, train
@@ -305,11 +306,12 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
 
 def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
                 mode: str) -> tuple[pycolmap.Reconstruction, pycolmap.Sim3d]:
-    """``start`` with the trained poses (back in its frame by a robust Sim(3) on the centres) and
-    intrinsics; a camera whose refined distortion would stop being invertible keeps its own."""
+    """``start`` with the trained poses (back in its frame by a robust Sim(3) on the centres, rigid
+    where rigs fix the scale) and intrinsics; a camera whose refined distortion would stop being
+    invertible keeps its own."""
     R_w, C_w = to_world(scene.norm, result.R, result.C)
     centres = np.stack([start.images[i].projection_center() for i in scene.image_ids])
-    sim = align_centres(C_w, centres, robust=True)
+    sim = align_centres(C_w, centres, robust=True, scale=not scale_fixed(start))
     R_out, C_out = sim3_apply(sim, R_w, C_w)
     cameras = {}
     if mode != "none":

@@ -16,6 +16,7 @@ from torch import Tensor
 from . import ColporfError, logger
 from .cameras import CameraGroup, distortion_turn, turn_rotation
 from .colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
+from .rigs import frame_layout
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,9 @@ def fit_normalisation(points: np.ndarray, centres: np.ndarray, quantile: float =
 
 @dataclass
 class Scene:
-    """Tensors for training. Images are ordered by name; index i is the frame index of PoRF.
+    """Tensors for training. Images are ordered by name (index i); frames (index f) by their first
+    image: PoRF refines one pose per frame, and image i's camera-to-world pose is its frame's
+    composed with its fixed rig_from_sensor (``rig_R``, ``rig_t``; identity for a frame of one image).
 
     Cameras (index c) are the COLMAP cameras of the registered images; ``group`` [C] maps
     them to the physical camera whose intrinsics residual they share (turned members through
@@ -75,6 +78,11 @@ class Scene:
     norm: Normalisation
     R0: Tensor  # [N x 3 x 3] initial camera-to-world, normalised frame
     C0: Tensor  # [N x 3]
+    frame_index: Tensor  # [N] the image's frame
+    frame_R0: Tensor  # [F x 3 x 3] initial rig-to-world, normalised frame
+    frame_C0: Tensor  # [F x 3] the rig's origin
+    rig_R: Tensor  # [N x 3 x 3] rig_from_sensor rotation
+    rig_t: Tensor  # [N x 3] the sensor's centre in its rig, normalised units
     cam_index: Tensor  # [N]
     camera_ids: list[int]  # [C]
     group: Tensor  # [C] physical-camera index
@@ -111,6 +119,16 @@ class Scene:
     def num_images(self) -> int:
         return len(self.image_ids)
 
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_R0)
+
+    def on_rigs(self, R_f: Tensor, C_f: Tensor) -> tuple[Tensor, Tensor]:
+        """Every image's camera-to-world (R [N x 3 x 3], C [N x 3]) from its frame's (R_f [F x 3 x 3],
+        C_f [F x 3]): x_world = R_f (R_rig x_cam + t_rig) + C_f. Exact for frames of one image."""
+        R_f, C_f = R_f[self.frame_index], C_f[self.frame_index]
+        return R_f @ self.rig_R, C_f + torch.einsum("nij,nj->ni", R_f, self.rig_t)
+
     def to(self, device: torch.device) -> "Scene":
         """Move every tensor to ``device`` (returns self; the scene is built for one device)."""
         for name, value in vars(self).items():
@@ -141,6 +159,8 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
     centres = np.stack([p.translation for p in poses])
     points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
     norm = fit_normalisation(points, centres)
+    layout = frame_layout(rec, image_ids)
+    rig_to_world = [rec.frames[f].rig_from_world.inverse() for f in layout.frame_ids]
 
     camera_ids = sorted({rec.images[i].camera_id for i in image_ids})
     cidx = {c: k for k, c in enumerate(camera_ids)}
@@ -196,6 +216,11 @@ def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[
         norm=norm,
         R0=_f32(R_c2w),
         C0=_f32(norm.to_norm(centres)),
+        frame_index=torch.as_tensor(layout.frame_index),
+        frame_R0=_f32(np.stack([p.rotation.matrix() for p in rig_to_world])),
+        frame_C0=_f32(norm.to_norm(np.stack([p.translation for p in rig_to_world]))),
+        rig_R=_f32(layout.rig_R),
+        rig_t=_f32(layout.rig_t / norm.scale),
         cam_index=torch.as_tensor([cidx[rec.images[i].camera_id] for i in image_ids]),
         camera_ids=camera_ids,
         group=torch.as_tensor([gidx[c] for c in camera_ids]),

@@ -113,7 +113,7 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, chec
                     sums = now if not sums else [a + b for a, b in zip(sums, now)]
             if it % conf.log_every == 0 or it == conf.iters - 1:
                 with torch.no_grad():
-                    R, C = (t.cpu().numpy() for t in model.pose())
+                    R, C = (t.cpu().numpy() for t in model.camera_poses())
                 rec = {k: float(v.detach()) for k, v in terms.items()}
                 rec.update(iteration=it, seconds=time.perf_counter() - start,
                            inv_s=float(model.field.inv_s().detach()),
@@ -134,7 +134,7 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, chec
     bar.close()
     with torch.no_grad():
         d, f, c, dk = (v / (conf.iters - avg_from) for v in sums)
-        R, C = model.pose.compose(d)
+        R, C = model.camera_poses(d)
     return TrainResult(
         R=R.double().cpu().numpy(), C=C.double().cpu().numpy(),
         focal=f.double().cpu().numpy(), pp=c.double().cpu().numpy(),

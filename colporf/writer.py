@@ -26,25 +26,28 @@ def sim3_apply(sim: pycolmap.Sim3d, R: np.ndarray, C: np.ndarray) -> tuple[np.nd
     return Rs @ R, sim.scale * C @ Rs.T + sim.translation
 
 
-def align_centres(src: np.ndarray, tgt: np.ndarray, robust: bool) -> pycolmap.Sim3d:
-    """tgt_from_src on camera centres: Umeyama, or LO-RANSAC at 2% of the scene extent.
+def align_centres(src: np.ndarray, tgt: np.ndarray, robust: bool, scale: bool = True) -> pycolmap.Sim3d:
+    """tgt_from_src on camera centres: Umeyama, or LO-RANSAC at 2% of the scene extent; without
+    ``scale`` a rigid motion (rigs whose sensor offsets fix the scale: :func:`colporf.rigs.scale_fixed`).
 
     Fewer than 3 cameras do not fix a similarity: identity then.
     """
     if len(src) < 3:
         return pycolmap.Sim3d()
-    sim = None
+    estimate, estimate_robust = ((pycolmap.estimate_sim3d, pycolmap.estimate_sim3d_robust) if scale else
+                                 (pycolmap.estimate_rigid3d, pycolmap.estimate_rigid3d_robust))
+    found = None
     if robust:
         opts = pycolmap.RANSACOptions()
         opts.max_error = 0.02 * float(np.linalg.norm(tgt - tgt.mean(0), axis=1).mean()) + 1e-12
         opts.random_seed = 0
-        sim = pycolmap.estimate_sim3d_robust(src, tgt, opts)
-        sim = sim["tgt_from_src"] if isinstance(sim, dict) else sim
-    if sim is None:
-        sim = pycolmap.estimate_sim3d(src, tgt)
-    if sim is None:
+        found = estimate_robust(src, tgt, opts)
+        found = found["tgt_from_src"] if isinstance(found, dict) else found
+    if found is None:
+        found = estimate(src, tgt)
+    if found is None:
         raise ColporfError("cannot align the refined cameras onto the input ones (degenerate centres)")
-    return sim
+    return found if scale else pycolmap.Sim3d(1.0, found.rotation, found.translation)
 
 
 def refined_camera(cam: pycolmap.Camera, focal: np.ndarray, pp: np.ndarray, dist_delta: np.ndarray) -> pycolmap.Camera:
@@ -63,7 +66,9 @@ def refined_camera(cam: pycolmap.Camera, focal: np.ndarray, pp: np.ndarray, dist
 
 def updated_model(rec: pycolmap.Reconstruction, image_ids: list[int], R_c2w: np.ndarray, C: np.ndarray,
                   cameras: dict[int, pycolmap.Camera]) -> pycolmap.Reconstruction:
-    """A copy of ``rec`` with new world poses for ``image_ids`` and the given cameras, no points."""
+    """A copy of ``rec`` with new world poses for ``image_ids`` and the given cameras, no points.
+    The images of one multi-camera frame must agree through its rig (they set the frame's pose
+    in turn)."""
     out = pycolmap.Reconstruction(rec)
     for cam_id, cam in cameras.items():
         out.cameras[cam_id].params = cam.params
@@ -122,9 +127,13 @@ def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, 
                     db.update_camera(cam)
         finally:
             db.close()
+        # COLMAP's point triangulator refines the rigs' sensor_from_rig by default, which moves every
+        # non-reference sensor's images (0.30 -> 0.28 of a 3-camera rig's baseline, measured): poses stay
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.ba_refine_sensor_from_rig = False
         with native_stderr_to(log):
             return pycolmap.triangulate_points(pycolmap.Reconstruction(rec), str(database), str(images_dir), str(work),
-                                               clear_points=True)
+                                               clear_points=True, options=opts)
     except Exception as e:
         lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()] if log.exists() else []
         raise ColporfError(f"point triangulation failed: {lines[-1] if lines else e}") from None

@@ -218,3 +218,104 @@ def overfitted(root: Path, seed: int = 0) -> Path:
     pycolmap.Reconstruction(str(BUNDLED / "gt")).write_binary(str(root / "gt"))
     return root
 
+
+
+RIG_FRAMES = slice(0, None, 3)  # every third bundled view is a frame: 8 frames
+RIG_SENSORS = (  # rig_from_sensor of each non-reference sensor: (rotation vector, centre in the rig), exact
+    (np.radians([2.0, 8.0, 0.0]), np.array([-0.3, 0.0, 0.0])),
+    (np.radians([-3.0, -8.0, 3.0]), np.array([0.3, 0.05, 0.02])),
+)
+
+
+def _make_scene_module():
+    """examples/make_scene.py (its ray tracer and the bundled scene's textures), imported by path."""
+    import importlib.util
+    import sys
+    path = BUNDLED.parent / "make_scene.py"
+    spec = importlib.util.spec_from_file_location("make_scene", path)
+    ms = importlib.util.module_from_spec(spec)
+    sys.modules["make_scene"] = ms  # the render pool pickles its functions by module name
+    spec.loader.exec_module(ms)
+    return ms
+
+
+def rig(root: Path, sensors: int = 3) -> Path:
+    """The bundled scene seen by a rig of ``sensors`` (2 or 3) cameras, one COLMAP 4 frame per
+    instant: the reference sensor at every third bundled view (its images are the bundled ones),
+    the others at exact sensor_from_rig offsets (:data:`RIG_SENSORS`), rendered by the same ray
+    tracer. Each sensor is its own PINHOLE camera (the true one); keypoints and verified matches
+    from COLMAP's SIFT on the rendered images; frame poses perturbed like the other variants'."""
+    import multiprocessing
+    ms = _make_scene_module()
+    rng = np.random.default_rng(ms.SEED)
+    tex, bgtex = ms.SolidTexture(rng, kmin=ms.OBJ_K[0], kmax=ms.OBJ_K[1]), ms.SolidTexture(rng)
+    refs = ms.make_poses(rng)[RIG_FRAMES]
+    sensor_from_rig = [pycolmap.Rigid3d()] + [
+        pycolmap.Rigid3d(pycolmap.Rotation3d(r), t).inverse() for r, t in RIG_SENSORS[:sensors - 1]]
+    gt = pycolmap.Reconstruction()
+    the_rig = pycolmap.Rig(rig_id=1)
+    for s in range(sensors):
+        cam = pycolmap.Camera(TRUE.todict())
+        cam.camera_id = s + 1
+        gt.add_camera(cam)
+        if s == 0:
+            the_rig.add_ref_sensor(cam.sensor_id)
+        else:
+            the_rig.add_sensor(cam.sensor_id, sensor_from_rig[s])
+    gt.add_rig(the_rig)
+    jobs, names = [], []
+    for f, (R, C) in enumerate(refs):
+        frame = pycolmap.Frame(frame_id=f + 1, rig_id=1)
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ C)
+        images = []
+        for s in range(sensors):
+            name = f"frame{f:02d}_cam{s}.png"
+            image = pycolmap.Image(name=name, camera_id=s + 1, image_id=f * sensors + s + 1, frame_id=f + 1)
+            frame.add_data_id(image.data_id)
+            images.append(image)
+            pose = sensor_from_rig[s] * frame.rig_from_world
+            jobs.append((pose.rotation.matrix(), pose.inverse().translation))
+            names.append(name)
+        gt.add_frame(frame)
+        for image in images:
+            gt.add_image(image)
+    (root / "images").mkdir(parents=True)
+    pool = multiprocessing.get_context("fork").Pool(2)
+    pixels = pool.starmap(ms.render, [(R, C, tex, bgtex) for R, C in jobs])
+    pool.close()
+    pool.join()
+    for name, img in zip(names, pixels):
+        cv2.imwrite(str(root / "images" / name), img[:, :, ::-1])
+    with tempfile.TemporaryDirectory() as tmp:  # COLMAP's SIFT and verified matches, by image name
+        scratch = Path(tmp) / "db"
+        extract = pycolmap.FeatureExtractionOptions(num_threads=1, use_gpu=False)
+        pycolmap.extract_features(scratch, root / "images", camera_mode=pycolmap.CameraMode.SINGLE,
+                                  extraction_options=extract, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(scratch, matching_options=pycolmap.FeatureMatchingOptions(num_threads=1,
+                                                                                           use_gpu=False),
+                                  device=pycolmap.Device.cpu)
+        db = pycolmap.Database.open(str(scratch))
+        try:
+            by_id = {im.image_id: im.name for im in db.read_all_images()}
+            kps = {by_id[i]: db.read_keypoints(i) for i in by_id}
+            pairs = [(by_id[a], by_id[b], g) for p, g in zip(*db.read_two_view_geometries())
+                     for a, b in [pycolmap.pair_id_to_image_pair(p)]]
+        finally:
+            db.close()
+    db = pycolmap.Database.open(str(root / "database.db"))
+    try:
+        for cam in gt.cameras.values():
+            db.write_camera(cam, use_camera_id=True)
+        db.write_rig(the_rig, use_rig_id=True)
+        for frame in gt.frames.values():
+            db.write_frame(frame, use_frame_id=True)
+        ids = {}
+        for image in gt.images.values():
+            db.write_image(image, use_image_id=True)
+            db.write_keypoints(image.image_id, kps[image.name].astype(np.float32))
+            ids[image.name] = image.image_id
+        for a, b, g in pairs:
+            db.write_two_view_geometry(ids[a], ids[b], g)
+    finally:
+        db.close()
+    return finish(root, gt)

@@ -82,37 +82,46 @@ def make_pose_model(R0: Tensor, C0: Tensor, conf: PoseConfig) -> InitialPoseResi
 
 
 def pose_preconditioner(scene: "Scene", pad: float, max_points: int = 256) -> Tensor:
-    """CamP-style (Park et al. 2023) preconditioners [N x 6 x 6] of the pose residuals: each frame's
-    6 residual directions mixed and rescaled so that a unit step moves its triangulated points'
-    projections about equally, whatever the direction (a rotation about an image axis and a
-    translation along the other are nearly the same motion, and motion along the optical axis
-    barely shows): P = s (J^T J / n + pad * tr/6 I)^(-1/2), J the pinhole projection's Jacobian at
-    the start poses, ``pad`` bounding how far a weak direction is amplified. The scale s (the
-    frames' RMS sensitivity per unit step, unpreconditioned) keeps the learning rate's meaning.
-    Frames with < 3 points get s I."""
-    n = scene.num_images
-    r0 = torch.as_tensor(so3_log_np(scene.R0.double().cpu().numpy()), dtype=torch.float64)
-    C0, f0, c0 = (t.double().cpu() for t in (scene.C0, scene.f0, scene.c0))
+    """CamP-style (Park et al. 2023) preconditioners [F x 6 x 6] of the frames' pose residuals: each
+    frame's 6 residual directions mixed and rescaled so that a unit step moves its triangulated
+    points' projections (in all of its images, through the rig) about equally, whatever the direction
+    (a rotation about an image axis and a translation along the other are nearly the same motion,
+    and motion along the optical axis barely shows): P = s (J^T J / n + pad * tr/6 I)^(-1/2), J the
+    pinhole projection's Jacobian at the start poses, ``pad`` bounding how far a weak direction is
+    amplified. The scale s (the frames' RMS sensitivity per unit step, unpreconditioned) keeps the
+    learning rate's meaning. Images with < 3 points add none; frames without any get s I."""
+    n = scene.num_frames
+    r0 = torch.as_tensor(so3_log_np(scene.frame_R0.double().cpu().numpy()), dtype=torch.float64)
+    C0, f0, c0, rig_R, rig_t = (t.double().cpu() for t in (scene.frame_C0, scene.f0, scene.c0, scene.rig_R,
+                                                           scene.rig_t))
     xyz = scene.track_xyz.double().cpu()
     gen = torch.Generator().manual_seed(0)
     sigma = torch.zeros(n, 6, 6, dtype=torch.float64)
     seen = torch.zeros(n, dtype=torch.bool)
-    for i in range(n):
-        start, count = int(scene.obs_offset[i]), int(scene.obs_count[i])
-        if count < 3:
+    for f in range(n):
+        views = []  # (image, its points)
+        for i in torch.nonzero(scene.frame_index.cpu() == f)[:, 0].tolist():
+            start, count = int(scene.obs_offset[i]), int(scene.obs_count[i])
+            if count >= 3:
+                pick = torch.randperm(count, generator=gen)[:max_points] + start
+                views.append((i, xyz[scene.obs_point[pick].cpu()]))
+        if not views:
             continue
-        pick = torch.randperm(count, generator=gen)[:max_points] + start
-        X = xyz[scene.obs_point[pick].cpu()]
-        cam = int(scene.cam_index[i])
+        points = sum(len(X) for _, X in views)
 
-        def project(d: Tensor, X: Tensor = X, i: int = i, cam: int = cam) -> Tensor:
-            R = so3_exp(r0[i:i + 1] + d[None, :3])[0]
-            x = (X - (C0[i] + d[3:])) @ R  # camera coordinates: R^T (X - C)
-            return (f0[cam] * x[:, :2] / x[:, 2:].clamp_min(1e-6) + c0[cam]).reshape(-1)
+        def project(d: Tensor, f: int = f, views: list = views) -> Tensor:
+            R_f = so3_exp(r0[f:f + 1] + d[None, :3])[0]
+            out = []
+            for i, X in views:
+                R, C = R_f @ rig_R[i], C0[f] + d[3:] + R_f @ rig_t[i]
+                x = (X - C) @ R  # camera coordinates: R^T (X - C)
+                cam = int(scene.cam_index[i])
+                out.append((f0[cam] * x[:, :2] / x[:, 2:].clamp_min(1e-6) + c0[cam]).reshape(-1))
+            return torch.cat(out)
 
         J = torch.autograd.functional.jacobian(project, torch.zeros(6, dtype=torch.float64))
-        sigma[i] = J.T @ J / len(pick)
-        seen[i] = True
+        sigma[f] = J.T @ J / points
+        seen[f] = True
     if not seen.any():
         return torch.eye(6).expand(n, 6, 6).clone().to(scene.C0.device)
     trace = torch.diagonal(sigma, dim1=1, dim2=2).sum(-1)
