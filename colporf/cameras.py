@@ -272,7 +272,7 @@ def regrouped(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> pycolm
         rig_ids[rig_id] = max(out.rigs, default=0) + 1  # clear of the trivial rigs' ids (their cameras')
         out.add_rig(copy_rig(rec.rigs[rig_id], rig_ids[rig_id]))
     for src_frame in rec.frames.values():
-        if src_frame.rig_id in rig_ids and src_frame.has_pose:
+        if src_frame.rig_id in rig_ids and src_frame.has_pose():
             frame = pycolmap.Frame(frame_id=max(out.frames, default=0) + 1, rig_id=rig_ids[src_frame.rig_id])
             frame.rig_from_world = src_frame.rig_from_world
             images = [_copy_image(rec.images[d.id], out.cameras[rec.images[d.id].camera_id], 0, frame.frame_id)

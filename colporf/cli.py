@@ -95,6 +95,9 @@ def main() -> None:
 @click.option("--pose-model", type=click.Choice(["porf", "per-frame"]), default="porf", show_default=True)
 @click.option("--refine-intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="all",
               show_default=True, help="Which camera parameters are refined with the poses.")
+@click.option("--refine-rigs", is_flag=True,
+              help="Multi-camera rigs: the bundle adjustment also refines each non-reference sensor's"
+                   " sensor_from_rig (sensors seen in enough frames; default: kept as given).")
 @click.option("--no-epipolar", is_flag=True, help="Drop the epipolar loss (rendering only).")
 @click.option("--no-feature-stage", is_flag=True,
               help="Skip the denser SIFT + bundle adjustment before the joint optimisation (the paper's pipeline).")
@@ -107,8 +110,8 @@ def main() -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, warnings only.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
 def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None, preset: str,
-           iters: int | None, device: str, pose_model: str, refine_intrinsics: str, no_epipolar: bool,
-           no_feature_stage: bool, seed: int,
+           iters: int | None, device: str, pose_model: str, refine_intrinsics: str, refine_rigs: bool,
+           no_epipolar: bool, no_feature_stage: bool, seed: int,
            overrides: tuple[str, ...], overwrite: bool, resume: bool, quiet: bool, verbose: bool) -> None:
     """Refine the model in SPARSE_DIR (images in IMAGES_DIR) into OUT_DIR."""
     setup_logging(quiet, verbose)
@@ -120,6 +123,7 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
         conf.device, conf.seed = device, seed
         conf.pose.model = pose_model
         conf.intrinsics.mode = refine_intrinsics
+        conf.features.refine_rigs = refine_rigs
         if iters is not None:
             conf.iters = iters
         if no_epipolar:

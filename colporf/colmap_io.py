@@ -114,10 +114,10 @@ def read_model(sparse_dir: Path) -> pycolmap.Reconstruction:
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})[0]
         raise ColporfError(f"the model in {sparse_dir} has two images named {dup!r}")
+    check_rigs(rec, str(sparse_dir))  # before any image pose is read through an uncalibrated rig
     for image in rec.images.values():
         if image.has_pose and not (np.all(np.isfinite(image.cam_from_world().matrix()))):
             raise ColporfError(f"image {image.name} has a non-finite pose in {sparse_dir}")
-    check_rigs(rec, str(sparse_dir))
     return rec
 
 

@@ -30,7 +30,7 @@ from . import ColporfError, logger
 from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
                       invertible_fraction, onto_groups, photo_tags, physical_groups, regrouped, set_freedom)
 from .config import FeatureConfig
-from .rigs import scale_fixed
+from .rigs import rig_cameras, rig_freedom, scale_fixed
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, check_finite, native_stderr_to, triangulate
 
@@ -155,16 +155,17 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
     return out
 
 
-def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int, refine_rigs: bool) -> None:
+def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int,
+           free_sensors: set[int]) -> None:
     """One pycolmap BA (Cauchy loss) on ``rec`` in place: frame poses and points, plus what ``free``
-    says for every camera not in ``constant``, and with ``refine_rigs`` the rigs' sensor_from_rig.
-    Gauge: where fixed rigs fix the scale (:func:`colporf.rigs.scale_fixed`), one frame's pose
-    (fixing a second camera's distance too would impose the start's scale against the rig's);
-    else COLMAP's two cameras."""
+    says for every camera not in ``constant``, and the sensor_from_rig of the rig sensors (camera
+    ids) in ``free_sensors``. Gauge: where fixed rigs fix the scale (:func:`colporf.rigs.scale_fixed`),
+    one frame's pose (fixing a second camera's distance too would impose the start's scale against
+    the rig's); else COLMAP's two cameras."""
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = opts.refine_principal_point = free != "none"
     opts.refine_extra_params = free == "all"
-    opts.refine_sensor_from_rig = refine_rigs
+    opts.refine_sensor_from_rig = bool(free_sensors)
     opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
     # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -173,7 +174,10 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
         config.add_image(image_id)
     for cam_id in constant:
         config.set_constant_cam_intrinsics(cam_id)
-    if scale_fixed(rec) and not refine_rigs:
+    for cam_id in rig_cameras(rec) - free_sensors:
+        if not any(rig.is_ref_sensor(rec.cameras[cam_id].sensor_id) for rig in rec.rigs.values()):
+            config.set_constant_sensor_from_rig_pose(rec.cameras[cam_id].sensor_id)
+    if scale_fixed(rec) and not free_sensors:
         config.set_constant_rig_from_world_pose(min(rec.reg_frame_ids()))
     else:
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
@@ -196,12 +200,13 @@ def implausible(g: CameraGroup, after: pycolmap.Camera) -> str:
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
-                  log: Path, refine_rigs: bool = False) -> pycolmap.Reconstruction:
+                  log: Path, free_sensors: set[int] = frozenset()) -> pycolmap.Reconstruction:
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
     ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
     and no points. A group whose parameters run away (focal length, principal point beyond its
     tolerance, or a distortion that stops being invertible) frees less (:data:`DEMOTE`) and the
-    BA is redone. Where rigs fix the scale, the alignment is rigid."""
+    BA is redone. The rig sensors (camera ids) in ``free_sensors`` refine their sensor_from_rig;
+    where rigs fix the scale, the alignment is rigid."""
     while True:
         grouped = regrouped(rec, groups)
         grouped.update_point_3d_errors()
@@ -213,7 +218,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
                      if any(g.free in members for g in groups)] or [("none", ())]
             for tier, members in steps:
                 _solve(grouped, tier, {g.camera_ids[0] for g in groups if g.free not in members}, threads,
-                       refine_rigs)
+                       free_sensors)
         bad = [(g, why) for g in groups if g.free != "none"
                for why in [implausible(g, grouped.cameras[g.camera_ids[0]])] if why]
         if not bad:
@@ -289,13 +294,14 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
         logger.info("triangulation with the group cameras: %d points, %d observations", tri.num_points3D(),
                     observations(tri))
     set_freedom(groups, image_observations(tri), *freedom)
+    free_sensors = rig_freedom(tri, conf.min_images if conf.refine_rigs else None)
     n_shared = sum(len(g.camera_ids) > 1 for g in groups)
     logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),
                 n_shared, ", ".join(f"{t} {sum(g.free == t for g in groups)}" for t in ("all", "focal-pp", "none")))
     rounds = tqdm(range(conf.max_rounds), desc="bundle adjustment rounds", disable=not show_progress,
                   dynamic_ncols=True)
     for round_ in rounds:
-        posed = bundle_adjust(tri, groups, conf.threads, log, conf.refine_rigs)
+        posed = bundle_adjust(tri, groups, conf.threads, log, free_sensors)
         retri = triangulate(posed, database, ws.images, ws.root / "triangulation", log)
         seen, grown = observations(tri), observations(retri)
         history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})

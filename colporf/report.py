@@ -14,6 +14,7 @@ from .cameras import intrinsics_change
 from .config import RefineConfig
 from .features import FeatureResult
 from .geometry import rotation_angle_deg
+from .rigs import describe_rigs
 from .scene import Scene
 from .trainer import TrainResult
 
@@ -127,7 +128,8 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
                     "mean_centre_change": float(cen.mean()), "num_points3D": final.num_points3D(),
                     "mean_reprojection_error_px": float(final.compute_mean_reprojection_error()),
                     "stages_kept": [k for k, v in stages.items() if k != "input" and v.get("kept")],
-                    "heldout_sampson_px": heldout, "cameras_regrouped": regrouped},
+                    "heldout_sampson_px": heldout, "cameras_regrouped": regrouped,
+                    "num_frames": len({rec.images[i].frame_id for i in ids}), "rigs": describe_rigs(rec, final)},
         "stages": stages,
         "feature_rounds": feat.log,
         "warnings": warnings,

@@ -16,6 +16,7 @@ import numpy as np
 import pycolmap
 
 from . import ColporfError
+from .geometry import rotation_angle_deg
 
 BASELINE_EPS = 1e-9  # sensor_from_rig translations below this (world units) are a shared centre
 
@@ -36,9 +37,39 @@ def copy_rig(rig: pycolmap.Rig, rig_id: int) -> pycolmap.Rig:
     return out
 
 
-def has_rigs(rec: pycolmap.Reconstruction) -> bool:
-    """Whether some registered frame holds more than one image."""
-    return any(f.has_pose and len(f.image_ids) > 1 for f in rec.frames.values())
+def rig_freedom(rec: pycolmap.Reconstruction, min_frames: int | None) -> set[int]:
+    """The non-reference rig sensors (camera ids) whose sensor_from_rig a bundle adjustment may
+    refine: none unless asked (``min_frames`` None), else those seen in at least ``min_frames``
+    registered frames (fewer trade their offset off against those frames' poses)."""
+    if min_frames is None:
+        return set()
+    ref = {rig.ref_sensor_id.id for rig in rec.rigs.values()}
+    frames: dict[int, int] = {}
+    for image in rec.images.values():
+        if image.has_pose and len(rec.frames[image.frame_id].image_ids) > 1:
+            frames[image.camera_id] = frames.get(image.camera_id, 0) + 1
+    return {c for c, n in frames.items() if n >= min_frames and c not in ref and c in rig_cameras(rec)}
+
+
+def describe_rigs(before: pycolmap.Reconstruction, after: pycolmap.Reconstruction) -> list[dict]:
+    """What report.json records of each multi-camera rig: its sensors (camera ids), registered
+    frames, and how far each non-reference sensor's sensor_from_rig moved (0 unless --refine-rigs)."""
+    out = []
+    for rig_id, rig in sorted(before.rigs.items()):
+        if rig.num_sensors() < 2:
+            continue
+        moved = {}
+        for sensor, pose in rig.non_ref_sensors.items():
+            if pose is None:
+                continue
+            new = after.rigs[rig_id].sensor_from_rig(sensor)
+            angle = rotation_angle_deg(pose.rotation.matrix()[None], new.rotation.matrix()[None])[0]
+            moved[str(sensor.id)] = {"rotation_deg": float(angle),
+                                     "translation": float(np.linalg.norm(new.translation - pose.translation))}
+        out.append({"rig_id": rig_id, "camera_ids": [rig.ref_sensor_id.id] + sorted(s.id for s in rig.non_ref_sensors),
+                    "frames": sum(f.rig_id == rig_id and f.has_pose() for f in before.frames.values()),
+                    "sensor_from_rig_change": moved})
+    return out
 
 
 def scale_fixed(rec: pycolmap.Reconstruction) -> bool:
@@ -46,7 +77,7 @@ def scale_fixed(rec: pycolmap.Reconstruction) -> bool:
     centres differ. Then only a rigid motion may align a result onto the input (a similarity
     would scale the sensor_from_rig translations too)."""
     for frame in rec.frames.values():
-        if not (frame.has_pose and len(frame.image_ids) > 1):
+        if not (frame.has_pose() and len(frame.image_ids) > 1):
             continue
         rig = rec.rigs[frame.rig_id]
         centres = [np.zeros(3) if rig.is_ref_sensor(d.sensor_id) else
@@ -60,7 +91,7 @@ def check_rigs(rec: pycolmap.Reconstruction, where: str) -> None:
     """One line for a rig layout colporf cannot refine: a registered frame whose rig has no
     sensor_from_rig for one of its images' cameras (a rig configured but never calibrated)."""
     for frame_id, frame in sorted(rec.frames.items()):
-        if not frame.has_pose or len(frame.image_ids) < 2:
+        if not frame.has_pose() or len(frame.image_ids) < 2:
             continue
         rig = rec.rigs[frame.rig_id]
         for d in frame.image_ids:

@@ -52,3 +52,20 @@ def default_refine(perturbed_project: Path, tmp_path_factory: pytest.TempPathFac
     result = run_cli("refine", perturbed_project / "sparse" / "0", perturbed_project / "images", "-o", out,
                      "--device", "cpu", "-q")
     return {"result": result, "out": out, "project": perturbed_project, "hashes_before": before}
+
+
+@pytest.fixture(scope="session")
+def rig_project(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bundled scene seen by a 3-camera rig, frames perturbed by 1 deg (tests/variants.py ``rig``)."""
+    from variants import rig
+    return rig(tmp_path_factory.mktemp("rig") / "project")
+
+
+@pytest.fixture(scope="session")
+def rig_refine(rig_project: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One `colporf refine` of the rig project (a short joint stage: the feature stage does the work)."""
+    before = tree_hashes(rig_project)
+    out = tmp_path_factory.mktemp("rig_refined") / "out"
+    result = run_cli("refine", rig_project / "sparse" / "0", rig_project / "images", "-o", out, "--iters", "60",
+                     "--device", "cpu", "-q")
+    return {"result": result, "out": out, "project": rig_project, "hashes_before": before}

@@ -24,6 +24,7 @@ import numpy as np
 import pycolmap
 
 from colporf.evaluate import perturb
+from colporf.writer import native_stderr_to
 from conftest import BUNDLED, PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED
 
 TRUE = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0])
@@ -263,7 +264,8 @@ def rig(root: Path, sensors: int = 3) -> Path:
         else:
             the_rig.add_sensor(cam.sensor_id, sensor_from_rig[s])
     gt.add_rig(the_rig)
-    jobs, names = [], []
+    jobs, names, copies = [], [], {}
+    bundled = sorted(p.name for p in (BUNDLED / "images").iterdir())[RIG_FRAMES]
     for f, (R, C) in enumerate(refs):
         frame = pycolmap.Frame(frame_id=f + 1, rig_id=1)
         frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ C)
@@ -273,6 +275,9 @@ def rig(root: Path, sensors: int = 3) -> Path:
             image = pycolmap.Image(name=name, camera_id=s + 1, image_id=f * sensors + s + 1, frame_id=f + 1)
             frame.add_data_id(image.data_id)
             images.append(image)
+            if s == 0:  # the reference sensor sits where a bundled view was rendered
+                copies[name] = bundled[f]
+                continue
             pose = sensor_from_rig[s] * frame.rig_from_world
             jobs.append((pose.rotation.matrix(), pose.inverse().translation))
             names.append(name)
@@ -286,7 +291,9 @@ def rig(root: Path, sensors: int = 3) -> Path:
     pool.join()
     for name, img in zip(names, pixels):
         cv2.imwrite(str(root / "images" / name), img[:, :, ::-1])
-    with tempfile.TemporaryDirectory() as tmp:  # COLMAP's SIFT and verified matches, by image name
+    for name, src in copies.items():
+        shutil.copyfile(BUNDLED / "images" / src, root / "images" / name)
+    with tempfile.TemporaryDirectory() as tmp, native_stderr_to(Path(tmp) / "log"):  # SIFT, verified matches
         scratch = Path(tmp) / "db"
         extract = pycolmap.FeatureExtractionOptions(num_threads=1, use_gpu=False)
         pycolmap.extract_features(scratch, root / "images", camera_mode=pycolmap.CameraMode.SINGLE,
