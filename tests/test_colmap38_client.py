@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from colmap38 import image_undistorter, make_project, model_analyzer, needs_colmap, parse_model_analyzer
@@ -36,3 +37,21 @@ def test_project_made_by_colmap38_refines(tmp_path: Path):
     assert {i: im.name for i, im in rin.images.items()} == {i: im.name for i, im in rout.images.items()}
     assert rout.num_points3D() > 100
     model_analyzer(out)
+
+
+@needs_colmap
+def test_colmap38_reads_a_refined_rig_as_its_images(rig_refine: dict, tmp_path: Path):
+    """COLMAP 3.8 knows no rigs: it ignores rigs.bin and frames.bin and reads images.bin, where
+    pycolmap writes every image's pose composed through its rig. So its undistorter (and MVS after
+    it) sees each image where the refined rig puts it, as independent cameras."""
+    assert rig_refine["result"].exit_code == 0, rig_refine["result"].stderr
+    out = rig_refine["out"]
+    rout = pycolmap.Reconstruction(str(out))
+    stats = parse_model_analyzer(model_analyzer(out))
+    assert int(stats["Registered images"]) == rout.num_reg_images() == 24
+    image_undistorter(rig_refine["project"] / "images", out, tmp_path / "mvs")
+    undistorted = pycolmap.Reconstruction(str(tmp_path / "mvs" / "sparse"))  # written by COLMAP 3.8
+    assert undistorted.num_frames() == 24  # pycolmap reads it as 24 single-camera frames
+    for image_id, image in rout.images.items():
+        pose = undistorted.images[image_id].cam_from_world().matrix()
+        assert np.abs(pose - image.cam_from_world().matrix()).max() < 1e-9
