@@ -361,7 +361,7 @@ def onto_groups(rec: pycolmap.Reconstruction, groups: list[CameraGroup], tol: fl
                     kept += 1
     if moved or kept:
         logger.info("cameras: %d images posed again with their group's camera (%d kept their pose: too few"
-                    " inliers)", moved, kept)
+                    " inliers, or in a multi-camera frame)", moved, kept)
     return out
 
 

@@ -143,6 +143,16 @@ def bundled_scene(tmp_path_factory: pytest.TempPathFactory):
                       tmp_path_factory.mktemp("ws"), conf)
 
 
+def test_a_single_camera_project_is_one_frame_per_image_exactly(bundled_scene):
+    """Without rigs every image is its own frame with an identity rig: the poses the pose field's
+    frames give are the images' own, bit for bit, so single-camera results do not change."""
+    scene = bundled_scene
+    assert scene.num_frames == scene.num_images and scene.frame_index.tolist() == list(range(scene.num_images))
+    R, C = scene.on_rigs(scene.frame_R0, scene.frame_C0)
+    assert torch.equal(R, scene.R0) and torch.equal(C, scene.C0)
+    assert torch.equal(scene.rig_R, torch.eye(3).expand_as(scene.rig_R)) and not scene.rig_t.any()
+
+
 def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(bundled_scene):
     from colporf.config import RenderConfig
     from colporf.render import sample_depths, sample_rays, surface_depths

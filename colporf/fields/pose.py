@@ -15,8 +15,9 @@ if TYPE_CHECKING:
 
 
 class InitialPoseResidual(nn.Module):
-    """Initial camera-to-world poses plus a 6-D residual in the paper's additive composition:
-    r = r0 + dr (axis-angle), t = t0 + dt (camera centre, normalised frame)."""
+    """Initial frame poses (rig-to-world; camera-to-world for a frame of one image) plus a 6-D
+    residual in the paper's additive composition: r = r0 + dr (axis-angle), t = t0 + dt (the rig's
+    origin, normalised frame)."""
 
     def __init__(self, R0: Tensor, C0: Tensor):
         super().__init__()
@@ -26,15 +27,15 @@ class InitialPoseResidual(nn.Module):
         self.register_buffer("precond", torch.eye(6, device=R0.device).expand(len(R0), 6, 6).clone())
 
     def residual(self) -> Tensor:
-        """[N x 6] (dr, dt)."""
+        """[F x 6] (dr, dt)."""
         raise NotImplementedError
 
     def forward(self) -> tuple[Tensor, Tensor]:
-        """Refined camera-to-world rotations [N x 3 x 3] and centres [N x 3] of all frames."""
+        """Refined rig-to-world rotations [F x 3 x 3] and origins [F x 3] of all frames."""
         return self.compose(self.residual())
 
     def compose(self, d: Tensor) -> tuple[Tensor, Tensor]:
-        """The poses of residual ``d`` [N x 6] (additive and linear: an average of residuals is a
+        """The poses of residual ``d`` [F x 6] (additive and linear: an average of residuals is a
         pose), through each frame's preconditioner (identity unless :func:`pose_preconditioner`)."""
         d = torch.einsum("nij,nj->ni", self.precond, d)
         return so3_exp(self.r0 + d[:, :3]), self.t0 + d[:, 3:]
@@ -43,8 +44,8 @@ class InitialPoseResidual(nn.Module):
 class PoseResidualField(InitialPoseResidual):
     """PoRF: one MLP shared by all frames maps (i_norm, r0, t0) to an alpha-scaled 6-D residual.
 
-    r0 is the axis-angle of the initial camera-to-world rotation, t0 the camera centre in the
-    normalised frame. The last layer starts at zero, so training starts exactly at COLMAP's poses.
+    r0 is the axis-angle of the initial rig-to-world rotation, t0 the rig's origin (the camera
+    centre for a frame of one image) in the normalised frame. The last layer starts at zero, so training starts exactly at COLMAP's poses.
     """
 
     def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
@@ -62,12 +63,12 @@ class PoseResidualField(InitialPoseResidual):
         self.alpha = conf.alpha
 
     def residual(self) -> Tensor:
-        """[N x 6] (dr, dt) in the normalised frame, already alpha-scaled."""
+        """[F x 6] (dr, dt) in the normalised frame, already alpha-scaled."""
         return self.alpha * self.mlp(self.inputs)
 
 
 class PerFramePose(InitialPoseResidual):
-    """The conventional baseline: a free zero-initialised 6-D residual per image, same composition."""
+    """The conventional baseline: a free zero-initialised 6-D residual per frame, same composition."""
 
     def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
         super().__init__(R0, C0)
