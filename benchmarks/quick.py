@@ -31,6 +31,7 @@ QUICK: dict[str, tuple[list[str], str]] = {
     "export.py": (["--quick", "--out", "{work}/export"], "| bundled | neus |"),
     "fuzz.py": (["--quick", "--out", "{work}/fuzz"], "| all |"),
     "plain_scene.py": (["--quick", "{work}/plain"], "rotation error"),
+    "rig.py": (["--quick", "--work", "{work}"], "| 3 | rig |"),
     "scale.py": (["--quick", "--work", "{work}"], "| 640x480 | 12 |"),
     "speed.py": (["--quick"], "ms/iter"),
     "stops.py": (["--quick"], "| SIGINT |"),

@@ -48,7 +48,7 @@ def rig_freedom(rec: pycolmap.Reconstruction, min_frames: int | None) -> set[int
     for image in rec.images.values():
         if image.has_pose and len(rec.frames[image.frame_id].image_ids) > 1:
             frames[image.camera_id] = frames.get(image.camera_id, 0) + 1
-    return {c for c, n in frames.items() if n >= min_frames and c not in ref and c in rig_cameras(rec)}
+    return {c for c, n in frames.items() if n >= min_frames and c not in ref}
 
 
 def describe_rigs(before: pycolmap.Reconstruction, after: pycolmap.Reconstruction) -> list[dict]:
@@ -66,7 +66,8 @@ def describe_rigs(before: pycolmap.Reconstruction, after: pycolmap.Reconstructio
             angle = rotation_angle_deg(pose.rotation.matrix()[None], new.rotation.matrix()[None])[0]
             moved[str(sensor.id)] = {"rotation_deg": float(angle),
                                      "translation": float(np.linalg.norm(new.translation - pose.translation))}
-        out.append({"rig_id": rig_id, "camera_ids": [rig.ref_sensor_id.id] + sorted(s.id for s in rig.non_ref_sensors),
+        out.append({"rig_id": rig_id,
+                    "camera_ids": [rig.ref_sensor_id.id] + sorted(s.id for s in rig.non_ref_sensors),
                     "frames": sum(f.rig_id == rig_id and f.has_pose() for f in before.frames.values()),
                     "sensor_from_rig_change": moved})
     return out
@@ -110,10 +111,6 @@ class FrameLayout:
     frame_index: np.ndarray  # [N] the image's frame
     rig_R: np.ndarray  # [N x 3 x 3] rig_from_sensor rotation (sensor axes -> rig axes)
     rig_t: np.ndarray  # [N x 3] the sensor's centre in the rig (world units)
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.frame_ids)
 
 
 def frame_layout(rec: pycolmap.Reconstruction, image_ids: list[int]) -> FrameLayout:

@@ -38,9 +38,10 @@ from conftest import copy_project
 
 COLPORF = Path(sys.executable).with_name("colporf")
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
-# a short run: the point is how colporf meets its input, not the refinement
-BUDGET = ["--iters", "2", "--device", "cpu", "--set", "features.densify=false", "--set", "render.rays=64",
-          "--set", "field.resolutions=8,16", "--set", "render.eikonal_points=64", "-q"]
+# a short run: the point is how colporf meets its input, not the refinement (keypoint adjustment works on
+# the images and keypoints colporf has already read and checked; tests/test_keypoints.py is its own)
+BUDGET = ["--iters", "2", "--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
+          "--set", "render.rays=64", "--set", "field.resolutions=8,16", "--set", "render.eikonal_points=64", "-q"]
 DENSE = ["--set", "features.densify=true", "--set", "features.max_features=400", "--set", "features.max_rounds=1"]
 FAILURES = ("traceback", "internal-error", "not-one-error-line", "hang", "crash", "modified-input", "half-output",
             "invalid-output")

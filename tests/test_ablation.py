@@ -12,6 +12,7 @@ import pytest
 from conftest import BUNDLED, run_cli
 
 ITERS = "300"
+RAYS = "256"  # half the default: the comparison, not the budget
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def gtk_project(perturbed_project: Path, tmp_path_factory: pytest.TempPathFactor
 def rotation_error(gtk_project: Path, perturbed_project: Path, out: Path, *flags: str) -> float:
     result = run_cli("refine", gtk_project, perturbed_project / "images", "-o", out, "--database",
                      perturbed_project / "database.db", "--iters", ITERS, "--refine-intrinsics", "none",
-                     "--no-feature-stage", "-q", *flags)
+                     "--no-feature-stage", "--set", f"render.rays={RAYS}", "-q", *flags)
     assert result.exit_code == 0, result.stderr
     ev = run_cli("evaluate", out, BUNDLED / "gt", "--json")
     return json.loads(ev.stdout)["rotation_deg"]["mean"]

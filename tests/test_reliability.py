@@ -30,14 +30,19 @@ from colporf.writer import check_finite
 from conftest import copy_project, run_cli, tree_hashes
 
 COLPORF = Path(sys.executable).with_name("colporf")
-FAST = ["--device", "cpu", "--set", "features.densify=false", "--set", "render.rays=256"]
+# stops and resumes, not accuracy: the workspace's own matches, no keypoint adjustment (its own stop
+# is tested below, with it on)
+FAST = ["--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
+        "--set", "render.rays=256"]
 
 
 def fast_conf(iters: int = 40) -> RefineConfig:
-    """A short, deterministic run: one thread for COLMAP, the workspace's own matches, CPU."""
+    """A short, deterministic run: one thread for COLMAP, the workspace's own matches, no keypoint
+    adjustment, CPU."""
     conf = RefineConfig()
     conf.iters, conf.device = iters, "cpu"
     conf.features.densify, conf.features.threads = False, 1
+    conf.keypoints.adjust = False
     conf.render.rays = 256
     conf.checkpoint_every = 1e9  # saves only at a stop and after the last iteration
     return conf
@@ -183,6 +188,7 @@ def test_stop_after_keypoint_adjustment_resumes_with_its_keypoints(tmp_path: Pat
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
     conf = fast_conf(10)
+    conf.keypoints.adjust = True
     real = cref.adjust
 
     def stop_on_adjusted(ws, database, *a, **kw):
@@ -237,7 +243,8 @@ def test_signal_stops_cleanly_and_says_what_was_kept(tmp_path: Path, signum: int
     out = tmp_path / "out"
     densify = "true" if "SIFT" in marker else "false"
     run = Watched(project / "sparse" / "0", project / "images", "-o", out, "--iters", "60", "--device", "cpu",
-                  "--set", f"features.densify={densify}", "--set", "checkpoint_every=1", "-v")
+                  "--set", f"features.densify={densify}", "--set", "keypoints.adjust=false",
+                  "--set", "checkpoint_every=1", "-v")
     run.wait_for(marker)
     run.proc.send_signal(signum)
     code, stderr = run.finish()
@@ -250,8 +257,8 @@ def test_signal_stops_cleanly_and_says_what_was_kept(tmp_path: Path, signum: int
     assert tree_hashes(project) == before
     if signum == signal.SIGTERM and "joint" in kept and "re-tri" not in marker:
         result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "60",
-                         "--device", "cpu", "--set", "features.densify=false", "--set", "checkpoint_every=1",
-                         "--resume", "-q")
+                         "--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
+                         "--set", "checkpoint_every=1", "--resume", "-q")
         assert result.exit_code == 0, result.stderr
         assert_valid_output(out)
 

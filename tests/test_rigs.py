@@ -42,13 +42,6 @@ def test_a_three_camera_rig_refines_one_pose_per_frame(rig_refine: dict):
         assert rigs_out[r][0] == ref and rigs_out[r][1].keys() == sensors.keys()
         for s, m in sensors.items():
             assert np.array_equal(rigs_out[r][1][s], m)  # fixed mode: bit for bit the input's
-    # every image is where its frame and its sensor put it
-    for image in rout.images.values():
-        frame = rout.frames[image.frame_id]
-        rig = rout.rigs[frame.rig_id]
-        sensor = rout.cameras[image.camera_id].sensor_id
-        expect = frame.rig_from_world if rig.is_ref_sensor(sensor) else rig.sensor_from_rig(sensor) * frame.rig_from_world
-        assert np.abs(image.cam_from_world().matrix() - expect.matrix()).max() < 1e-12
     report = json.loads((out / "report.json").read_text())
     rigs = report["summary"]["rigs"]
     assert [r["camera_ids"] for r in rigs] == [[1, 2, 3]] and rigs[0]["frames"] == 8

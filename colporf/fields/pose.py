@@ -45,7 +45,8 @@ class PoseResidualField(InitialPoseResidual):
     """PoRF: one MLP shared by all frames maps (i_norm, r0, t0) to an alpha-scaled 6-D residual.
 
     r0 is the axis-angle of the initial rig-to-world rotation, t0 the rig's origin (the camera
-    centre for a frame of one image) in the normalised frame. The last layer starts at zero, so training starts exactly at COLMAP's poses.
+    centre for a frame of one image) in the normalised frame. The last layer starts at zero, so
+    training starts exactly at COLMAP's poses.
     """
 
     def __init__(self, R0: Tensor, C0: Tensor, conf: PoseConfig):
