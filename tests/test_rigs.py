@@ -13,6 +13,7 @@ import torch
 from colporf.config import FeatureConfig, RefineConfig
 from colporf.evaluate import evaluate
 from colporf.features import adjust
+from colporf.model import PoRFModel
 from colporf.refine import load_scene
 from colporf.workspace import build_workspace, to_user_names
 from conftest import run_cli, tree_hashes
@@ -58,7 +59,6 @@ def test_the_joint_stage_moves_whole_frames(rig_project: Path, tmp_path: Path):
     assert scene.num_images == 24 and scene.num_frames == 8
     R, C = scene.on_rigs(scene.frame_R0, scene.frame_C0)  # the start: exactly the images' own poses
     assert torch.allclose(R, scene.R0, atol=1e-6) and torch.allclose(C, scene.C0, atol=1e-5)
-    from colporf.model import PoRFModel
     model = PoRFModel(scene, conf)
     d = torch.zeros(8, 6)
     d[2, :3] = torch.tensor([0.01, -0.02, 0.005])

@@ -1,4 +1,4 @@
-"""Projects a real user brings, derived exactly from the bundled scene (no SfM, a few seconds each).
+"""Projects a real user brings, derived exactly from the bundled scene (no SfM; seconds each, the rig ~40 s).
 
 - ``distorted``: every image warped through one strongly distorted OPENCV camera, one COLMAP
   camera per image (COLMAP's default), focal lengths scattered by SfM-like noise;
@@ -6,16 +6,21 @@
   names in sub-folders with spaces and non-ASCII characters, and a database whose image,
   camera, rig and frame ids, camera models and parameters all differ from the model's;
 - ``overfitted``: a COLMAP camera per image whose intrinsics are off by a known amount (focal
-  length, distortion), with each pose fitted to its wrong camera, as a per-image SfM leaves them.
+  length, distortion), with each pose fitted to its wrong camera, as a per-image SfM leaves them;
+- ``rig``: the scene seen by a 2- or 3-camera rig (COLMAP 4 rigs and frames), the non-reference
+  sensors' views rendered by examples/make_scene.py's ray tracer, keypoints and matches by COLMAP.
 
-Both keep the bundled database's keypoints (moved exactly like the pixels) and verified
-matches, and a ground truth (``gt/``) transformed the same way. Poses are perturbed like the
-end-to-end test's (1 deg / 1 %).
+``distorted`` and ``layouts`` keep the bundled database's keypoints (moved exactly like the
+pixels) and verified matches, and a ground truth (``gt/``) transformed the same way. Poses are
+perturbed like the end-to-end test's (1 deg / 1 %).
 """
 
 from __future__ import annotations
 
+import importlib.util
+import multiprocessing
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -32,10 +37,10 @@ DISTORTION = [-0.25, 0.08, 0.001, -0.0015]  # k1 k2 p1 p2: ~20 px at the corners
 ROT90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera axes of a clockwise turn
 
 
-def read_bundled_db() -> tuple[dict[str, np.ndarray], list[tuple[str, str, pycolmap.TwoViewGeometry]]]:
-    """Keypoints by image name and verified geometries by name pair, from a copy of the database."""
+def read_db(path: Path) -> tuple[dict[str, np.ndarray], list[tuple[str, str, pycolmap.TwoViewGeometry]]]:
+    """Keypoints by image name and verified geometries by name pair, from a copy of a database."""
     with tempfile.TemporaryDirectory() as tmp:
-        shutil.copyfile(BUNDLED / "database.db", Path(tmp) / "db")
+        shutil.copyfile(path, Path(tmp) / "db")
         db = pycolmap.Database.open(str(Path(tmp) / "db"))
         try:
             names = {im.image_id: im.name for im in db.read_all_images()}
@@ -45,6 +50,10 @@ def read_bundled_db() -> tuple[dict[str, np.ndarray], list[tuple[str, str, pycol
         finally:
             db.close()
     return kps, pairs
+
+
+def read_bundled_db() -> tuple[dict[str, np.ndarray], list[tuple[str, str, pycolmap.TwoViewGeometry]]]:
+    return read_db(BUNDLED / "database.db")
 
 
 def write_db(path: Path, cameras: dict[str, pycolmap.Camera], ids: dict[str, int], kps: dict[str, np.ndarray],
@@ -220,7 +229,6 @@ def overfitted(root: Path, seed: int = 0) -> Path:
     return root
 
 
-
 RIG_FRAMES = slice(0, None, 3)  # every third bundled view is a frame: 8 frames
 RIG_SENSORS = (  # rig_from_sensor of each non-reference sensor: (rotation vector, centre in the rig), exact
     (np.radians([2.0, 8.0, 0.0]), np.array([-0.3, 0.0, 0.0])),
@@ -230,8 +238,6 @@ RIG_SENSORS = (  # rig_from_sensor of each non-reference sensor: (rotation vecto
 
 def _make_scene_module():
     """examples/make_scene.py (its ray tracer and the bundled scene's textures), imported by path."""
-    import importlib.util
-    import sys
     path = BUNDLED.parent / "make_scene.py"
     spec = importlib.util.spec_from_file_location("make_scene", path)
     ms = importlib.util.module_from_spec(spec)
@@ -246,7 +252,6 @@ def rig(root: Path, sensors: int = 3) -> Path:
     the others at exact sensor_from_rig offsets (:data:`RIG_SENSORS`), rendered by the same ray
     tracer. Each sensor is its own PINHOLE camera (the true one); keypoints and verified matches
     from COLMAP's SIFT on the rendered images; frame poses perturbed like the other variants'."""
-    import multiprocessing
     ms = _make_scene_module()
     rng = np.random.default_rng(ms.SEED)
     tex, bgtex = ms.SolidTexture(rng, kmin=ms.OBJ_K[0], kmax=ms.OBJ_K[1]), ms.SolidTexture(rng)
@@ -301,14 +306,7 @@ def rig(root: Path, sensors: int = 3) -> Path:
         pycolmap.match_exhaustive(scratch, matching_options=pycolmap.FeatureMatchingOptions(num_threads=1,
                                                                                            use_gpu=False),
                                   device=pycolmap.Device.cpu)
-        db = pycolmap.Database.open(str(scratch))
-        try:
-            by_id = {im.image_id: im.name for im in db.read_all_images()}
-            kps = {by_id[i]: db.read_keypoints(i) for i in by_id}
-            pairs = [(by_id[a], by_id[b], g) for p, g in zip(*db.read_two_view_geometries())
-                     for a, b in [pycolmap.pair_id_to_image_pair(p)]]
-        finally:
-            db.close()
+        kps, pairs = read_db(scratch)
     db = pycolmap.Database.open(str(root / "database.db"))
     try:
         for cam in gt.cameras.values():
