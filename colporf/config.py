@@ -20,7 +20,7 @@ from . import ColporfError
 
 @dataclass
 class PoseConfig:
-    model: Literal["porf", "per-frame"] = "porf"  # shared MLP residual field, or free per-image residuals
+    model: Literal["porf", "per-frame"] = "porf"  # shared MLP residual field, or free per-frame residuals
     hidden: int = 256  # PoRF MLP width (paper: 256)
     layers: int = 2  # PoRF hidden layers after the input layer (paper: 2)
     alpha: float = 0.01  # output scale of the residual (paper: 0.01)
