@@ -176,20 +176,6 @@ def test_bundled_scene_round_trips(tmp_path: Path):
     assert tree_hashes(BUNDLED) == before
 
 
-def test_a_refined_rig_exports_one_camera_per_image(rig_refine: dict, tmp_path: Path):
-    """A 3-camera rig's refined model (COLMAP 4 frames): every format gets one camera per image, each
-    where its frame and its sensor put it."""
-    assert rig_refine["result"].exit_code == 0, rig_refine["result"].stderr
-    model, images = rig_refine["out"], rig_refine["project"] / "images"
-    rec = pycolmap.Reconstruction(str(model))
-    meta = round_trip(model, images, tmp_path / "nerfstudio", "nerfstudio", rec, "rig")
-    assert len(meta["frames"]) == 24
-    export(model, images, tmp_path / "neus", "neus")
-    worst = check_neus(tmp_path / "neus", rec)
-    print(f"rig neus: max reprojection difference {worst:.2e} px")
-    assert worst < 0.01
-
-
 def dot_project(root: Path, seed: int = 0) -> tuple[Path, Path, dict[str, np.ndarray]]:
     """The bundled model's poses and points with a strongly distorted OPENCV camera per image
     (focal lengths scattered by 2 %, every fourth image portrait, as phones mix them), and images of

@@ -17,6 +17,7 @@ from colporf.model import PoRFModel
 from colporf.refine import load_scene
 from colporf.workspace import build_workspace, to_user_names
 from conftest import run_cli, tree_hashes
+from test_export import check_neus, export, round_trip
 
 
 def rig_layout(rec: pycolmap.Reconstruction) -> tuple:
@@ -49,6 +50,21 @@ def test_a_three_camera_rig_refines_one_pose_per_frame(rig_refine: dict):
     assert all(m["rotation_deg"] == 0 and m["translation"] == 0 for m in rigs[0]["sensor_from_rig_change"].values())
     assert report["summary"]["num_frames"] == 8 and report["summary"]["num_camera_groups"] == 3
     assert report["summary"]["heldout_sampson_px"]["output"] < report["summary"]["heldout_sampson_px"]["input"]
+
+
+def test_a_refined_rig_exports_one_camera_per_image(rig_refine: dict, tmp_path: Path):
+    """A 3-camera rig's refined model (COLMAP 4 frames): every format gets one camera per image, each
+    where its frame and its sensor put it (tests/test_export.py's readers; here, not there: the lowest
+    numpy that .ci/bounds.sh checks the exports with cannot run a refine)."""
+    assert rig_refine["result"].exit_code == 0, rig_refine["result"].stderr
+    model, images = rig_refine["out"], rig_refine["project"] / "images"
+    rec = pycolmap.Reconstruction(str(model))
+    meta = round_trip(model, images, tmp_path / "nerfstudio", "nerfstudio", rec, "rig")
+    assert len(meta["frames"]) == 24
+    export(model, images, tmp_path / "neus", "neus")
+    worst = check_neus(tmp_path / "neus", rec)
+    print(f"rig neus: max reprojection difference {worst:.2e} px")
+    assert worst < 0.01
 
 
 def test_the_joint_stage_moves_whole_frames(rig_project: Path, tmp_path: Path):
