@@ -30,7 +30,7 @@ from . import ColporfError, logger
 from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
                       invertible_fraction, onto_groups, photo_tags, physical_groups, regrouped, set_freedom)
 from .config import FeatureConfig
-from .rigs import rig_cameras, rig_freedom, scale_fixed
+from .rigs import non_reference_cameras, rig_freedom, scale_fixed
 from .workspace import Workspace, registered_ids
 from .writer import align_centres, check_finite, native_stderr_to, triangulate
 
@@ -174,8 +174,8 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
         config.add_image(image_id)
     for cam_id in constant:
         config.set_constant_cam_intrinsics(cam_id)
-    for cam_id in rig_cameras(rec) - free_sensors:
-        if not any(rig.is_ref_sensor(rec.cameras[cam_id].sensor_id) for rig in rec.rigs.values()):
+    if free_sensors:  # the other sensors keep their sensor_from_rig
+        for cam_id in non_reference_cameras(rec) - free_sensors:
             config.set_constant_sensor_from_rig_pose(rec.cameras[cam_id].sensor_id)
     if scale_fixed(rec) and not free_sensors:
         config.set_constant_rig_from_world_pose(min(rec.reg_frame_ids()))

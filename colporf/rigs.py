@@ -28,6 +28,17 @@ def rig_cameras(rec: pycolmap.Reconstruction) -> set[int]:
             if s.type == pycolmap.SensorType.CAMERA}
 
 
+def non_reference_cameras(rec: pycolmap.Reconstruction) -> set[int]:
+    """The rig cameras (:func:`rig_cameras`) that are not their rig's reference: those with a
+    sensor_from_rig to keep or refine."""
+    return rig_cameras(rec) - {rig.ref_sensor_id.id for rig in rec.rigs.values()}
+
+
+def rig_from_sensor(rig: pycolmap.Rig, sensor: pycolmap.sensor_t) -> pycolmap.Rigid3d:
+    """Where ``sensor`` sits in ``rig`` (the identity for the reference sensor)."""
+    return pycolmap.Rigid3d() if rig.is_ref_sensor(sensor) else rig.sensor_from_rig(sensor).inverse()
+
+
 def copy_rig(rig: pycolmap.Rig, rig_id: int) -> pycolmap.Rig:
     """``rig`` (its sensors and their sensor_from_rig) under another id."""
     out = pycolmap.Rig(rig_id=rig_id)
@@ -43,12 +54,11 @@ def rig_freedom(rec: pycolmap.Reconstruction, min_frames: int | None) -> set[int
     registered frames (fewer trade their offset off against those frames' poses)."""
     if min_frames is None:
         return set()
-    ref = {rig.ref_sensor_id.id for rig in rec.rigs.values()}
     frames: dict[int, int] = {}
     for image in rec.images.values():
         if image.has_pose and len(rec.frames[image.frame_id].image_ids) > 1:
             frames[image.camera_id] = frames.get(image.camera_id, 0) + 1
-    return {c for c, n in frames.items() if n >= min_frames and c not in ref}
+    return {c for c in non_reference_cameras(rec) if frames.get(c, 0) >= min_frames}
 
 
 def describe_rigs(before: pycolmap.Reconstruction, after: pycolmap.Reconstruction) -> list[dict]:
@@ -81,8 +91,7 @@ def scale_fixed(rec: pycolmap.Reconstruction) -> bool:
         if not (frame.has_pose() and len(frame.image_ids) > 1):
             continue
         rig = rec.rigs[frame.rig_id]
-        centres = [np.zeros(3) if rig.is_ref_sensor(d.sensor_id) else
-                   rig.sensor_from_rig(d.sensor_id).inverse().translation for d in frame.image_ids]
+        centres = [rig_from_sensor(rig, d.sensor_id).translation for d in frame.image_ids]
         if np.ptp(np.array(centres), axis=0).max() > BASELINE_EPS:
             return True
     return False
@@ -121,8 +130,7 @@ def frame_layout(rec: pycolmap.Reconstruction, image_ids: list[int]) -> FrameLay
         image = rec.images[image_id]
         frame_index.append(index.setdefault(image.frame_id, len(index)))
         rig = rec.rigs[rec.frames[image.frame_id].rig_id]
-        sensor = rec.cameras[image.camera_id].sensor_id
-        rig_from_sensor = pycolmap.Rigid3d() if rig.is_ref_sensor(sensor) else rig.sensor_from_rig(sensor).inverse()
-        rig_R.append(rig_from_sensor.rotation.matrix())
-        rig_t.append(np.asarray(rig_from_sensor.translation))
+        pose = rig_from_sensor(rig, rec.cameras[image.camera_id].sensor_id)
+        rig_R.append(pose.rotation.matrix())
+        rig_t.append(np.asarray(pose.translation))
     return FrameLayout(list(index), np.array(frame_index, np.int64), np.stack(rig_R), np.stack(rig_t))
