@@ -38,6 +38,7 @@ TURNS = {  # quarter turn t -> parameter -> (source parameter, sign, offset by "
          "p1": ("p2", -1, None), "p2": ("p1", 1, None), "sx1": ("sy1", 1, None), "sy1": ("sx1", -1, None)},
 }
 RADIAL = {"f", "k", "k1", "k2", "k3", "k4", "k5", "k6", "omega"}  # unchanged by a quarter turn
+WITH_K2 = {"SIMPLE_RADIAL": "RADIAL", "SIMPLE_RADIAL_FISHEYE": "RADIAL_FISHEYE"}  # the same + k2 (see radial_k2)
 
 
 @dataclass
@@ -70,6 +71,22 @@ class CameraGroup:
                 "size": [self.camera.width, self.camera.height], "refined": self.free,
                 "turned": sorted(c for c in self.camera_ids if self.turns.get(c)),
                 "params": list(map(float, self.camera.params))}
+
+
+def radial_k2(cam: pycolmap.Camera, add: bool) -> pycolmap.Camera:
+    """A copy of ``cam`` with a second radial coefficient (SIMPLE_RADIAL -> RADIAL, likewise the
+    fisheye pair; k2 = 0 is the same projection), or (``add`` false) without it again where it is
+    still 0. COLMAP's default model has one radial term, which suits an incremental SfM that
+    starts from few views; a bundle adjustment of a whole model has the observations for two. On
+    DTU scan65 (49 views, 47k observations) SIMPLE_RADIAL fits k = 0.028 and leaves the poses
+    0.160 deg off the calibration; with k1, k2 (k2 = 0.53 from either start) they are 0.128."""
+    out = pycolmap.Camera(cam.todict())
+    simpler = {v: k for k, v in WITH_K2.items()}
+    if add and cam.model_name in WITH_K2:
+        out.model, out.params = getattr(pycolmap.CameraModelId, WITH_K2[cam.model_name]), [*cam.params, 0.0]
+    elif not add and cam.model_name in simpler and cam.params[-1] == 0.0:
+        out.model, out.params = getattr(pycolmap.CameraModelId, simpler[cam.model_name]), list(cam.params[:-1])
+    return out
 
 
 def can_turn(cam: pycolmap.Camera) -> bool:
@@ -317,7 +334,11 @@ def apply_groups(rec: pycolmap.Reconstruction, grouped: pycolmap.Reconstruction,
     for g in groups:
         g.camera = pycolmap.Camera(grouped.cameras[g.camera_ids[0]].todict())
         for cam_id in g.camera_ids:
-            out.cameras[cam_id].params = g.member(cam_id).params
+            cam = g.member(cam_id)
+            if cam.model_name != out.cameras[cam_id].model_name:  # gained k2 (radial_k2)
+                out.cameras[cam_id] = cam
+            else:
+                out.cameras[cam_id].params = cam.params
         for image_id in g.image_ids:
             image = out.images[image_id]
             pose = _turned_pose(grouped.images[image_id].cam_from_world(), g.turns.get(image.camera_id, 0))

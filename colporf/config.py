@@ -57,6 +57,7 @@ class FeatureConfig:
     min_images: int = 3  # a camera group refines its intrinsics only if seen in this many images
     min_obs_focal: int = 300  # ... and with this many triangulated observations (focal, principal point)
     min_obs_distortion: int = 3000  # observations before distortion is freed too
+    radial_k2: bool = True  # a SIMPLE_RADIAL camera whose distortion is freed gains k2 (written as RADIAL)
     bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
     max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA

@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from . import ColporfError, logger
 from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
-                      invertible_fraction, onto_groups, photo_tags, physical_groups, regrouped, set_freedom)
+                      invertible_fraction, onto_groups, photo_tags, physical_groups, radial_k2, regrouped,
+                      set_freedom)
 from .config import FeatureConfig
 from .rigs import non_reference_cameras, rig_freedom, scale_fixed
 from .workspace import Workspace, registered_ids
@@ -225,6 +226,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
             break
         for g, why in bad:
             g.free = DEMOTE[g.free]
+            g.camera = radial_k2(g.camera, add=False)  # a k2 it may not refine is not written
             logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); %s", g.camera_ids[0],
                            len(g.image_ids), why, "its intrinsics stay fixed" if g.free == "none" else
                            "again with focal length and principal point only")
@@ -294,6 +296,9 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
         logger.info("triangulation with the group cameras: %d points, %d observations", tri.num_points3D(),
                     observations(tri))
     set_freedom(groups, image_observations(tri), *freedom)
+    for g in groups:
+        if conf.radial_k2 and g.free == "all":
+            g.camera = radial_k2(g.camera, add=True)
     free_sensors = rig_freedom(tri, conf.min_images if conf.refine_rigs else None)
     n_shared = sum(len(g.camera_ids) > 1 for g in groups)
     logger.info("cameras: %d COLMAP cameras as %d groups (%d shared); refined: %s", len(rec.cameras), len(groups),

@@ -102,7 +102,8 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
                   "rotation_change_deg": float(r), "rotation_change_by_features_deg": float(rf),
                   "centre_change": float(c)} for i, r, rf, c in zip(ids, rot, rot_feat, cen)]
     group_of = {c: g for g, grp in enumerate(feat.groups) for c in grp.camera_ids}
-    cameras = {str(cid): {"model": rec.cameras[cid].model_name, "group": group_of.get(cid),
+    cameras = {str(cid): {"model": rec.cameras[cid].model_name, "model_out": final.cameras[cid].model_name,
+                          "group": group_of.get(cid),
                           "refined": feat.groups[group_of[cid]].free if cid in group_of else "none",
                           "params_in": list(map(float, rec.cameras[cid].params)),
                           "params_after_features": list(map(float, start.cameras[cid].params)),

@@ -10,6 +10,7 @@ import pycolmap
 import pytest
 from click.testing import CliRunner, Result
 
+from colporf.cameras import WITH_K2
 from colporf.cli import main
 from colporf.evaluate import perturb
 
@@ -24,6 +25,12 @@ def run_cli(*args: str) -> Result:
 def tree_hashes(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def camera_layout(rec: pycolmap.Reconstruction) -> dict[int, tuple[str, int, int]]:
+    """Camera id -> (model, width, height), a SIMPLE_RADIAL camera as the RADIAL it may become where
+    the bundle adjustment frees its distortion (features.radial_k2: the same camera plus k2)."""
+    return {i: (WITH_K2.get(c.model_name, c.model_name), c.width, c.height) for i, c in rec.cameras.items()}
 
 
 def copy_project(dst: Path) -> Path:

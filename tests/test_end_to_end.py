@@ -8,7 +8,7 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from conftest import BUNDLED, run_cli, tree_hashes
+from conftest import BUNDLED, camera_layout, run_cli, tree_hashes
 
 
 def evaluate(model: Path) -> dict:
@@ -20,7 +20,7 @@ def evaluate(model: Path) -> dict:
 def identity(rec: pycolmap.Reconstruction) -> dict:
     return {
         "images": {i: (im.name, im.camera_id) for i, im in rec.images.items()},
-        "cameras": {i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()},
+        "cameras": camera_layout(rec),
     }
 
 

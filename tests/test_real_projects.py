@@ -20,8 +20,8 @@ from colporf.evidence import SANE_LOSS, evidence
 from colporf.features import adjust, densify
 from colporf.refine import choose_feature_stage, load_scene
 from colporf.workspace import build_workspace, to_user_names
-from conftest import BUNDLED, copy_project, run_cli, tree_hashes
-from variants import DISTORTION, TRUE, distorted, layouts, overfitted, upscaled
+from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
+from variants import DISTORTION, TRUE, distorted, layouts, overfitted, radial, upscaled
 
 ITERS = "60"  # the feature stage does most of the work; a short joint stage keeps the suite quick
 
@@ -35,11 +35,10 @@ def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict
     assert tree_hashes(project) == before  # inputs untouched
     rec_in, rec_out = pycolmap.Reconstruction(str(project / "sparse" / "0")), pycolmap.Reconstruction(str(out))
     gt = pycolmap.Reconstruction(str(project / "gt"))
-    # same images (ids, names), cameras (ids, models, sizes), rigs and frames
+    # same images (ids, names), cameras (ids, models or the same + k2, sizes), rigs and frames
     assert {i: (im.name, im.camera_id, im.frame_id) for i, im in rec_in.images.items()} == \
            {i: (im.name, im.camera_id, im.frame_id) for i, im in rec_out.images.items()}
-    assert {i: (c.model_name, c.width, c.height) for i, c in rec_in.cameras.items()} == \
-           {i: (c.model_name, c.width, c.height) for i, c in rec_out.cameras.items()}
+    assert camera_layout(rec_in) == camera_layout(rec_out)
     assert sorted(rec_in.rigs) == sorted(rec_out.rigs) and sorted(rec_in.frames) == sorted(rec_out.frames)
     assert rec_out.num_points3D() > 1000
     errors = {"in": evaluate(rec_in, gt)["rotation_deg"]["mean"], "out": evaluate(rec_out, gt)["rotation_deg"]["mean"]}
@@ -115,7 +114,7 @@ def test_overfitted_cameras_per_image_are_refined_as_one_camera(tmp_path: Path):
     cam = results[True].groups[0].camera
     print(f"rotation error: input {evaluate(rec, gt)['rotation_deg']['mean']:.3f}, one camera {err[True]:.4f},"
           f" cameras apart {err[False]:.4f} deg; camera {np.round(cam.params, 3)}")
-    assert len(results[True].groups) == 1 and cam.model_name == "SIMPLE_RADIAL"
+    assert len(results[True].groups) == 1 and cam.model_name == "RADIAL"  # distortion freed: k2 too
     assert abs(cam.params[0] / TRUE.params[0] - 1) < 0.005
     assert np.abs(cam.params[1:3] - TRUE.params[2:4]).max() < 1.0
     assert err[True] < 0.7 * err[False]
@@ -160,3 +159,31 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     rows = json.loads((tmp_path / "real.json").read_text())
     assert rows[0]["exit"] == 0 and rows[0]["summary"]["heldout_sampson_px"]["output"] is not None
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
+
+
+def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path):
+    """Images through a RADIAL lens (k1 -0.2, k2 0.3), modelled by COLMAP's default SIMPLE_RADIAL:
+    the feature stage's bundle adjustment adds k2 (features.radial_k2), recovers the lens and
+    halves the rotation error of the same stage without it; the written camera is RADIAL."""
+    project = radial(tmp_path / "project")
+    gt = pycolmap.Reconstruction(str(project / "gt"))
+    rec = pycolmap.Reconstruction(str(project / "sparse" / "0"))
+    ws = build_workspace(rec, project / "images", project / "database.db", tmp_path / "ws")
+    results, err = {}, {}
+    for k2 in (True, False):
+        conf = FeatureConfig(densify=False, radial_k2=k2)
+        results[k2] = adjust(ws, ws.database, "all", conf, tmp_path / "log", show_progress=False)
+        err[k2] = evaluate(to_user_names(results[k2].rec, ws.names), gt)["rotation_deg"]["mean"]
+    cams = {k: results[k].rec.cameras[1] for k in results}
+    true = gt.cameras[next(iter(gt.cameras))]
+    grid = np.stack(np.meshgrid(np.linspace(0, 320, 9), np.linspace(0, 240, 7)), -1).reshape(-1, 2)
+    # the lens as a map of the image: where each camera's ray through a pixel meets the true image
+    off = {k: np.abs(true.img_from_cam(np.c_[c.cam_from_img(grid), np.ones(len(grid))]) - grid).max()
+           for k, c in cams.items()}
+    print(f"rotation error: input {evaluate(rec, gt)['rotation_deg']['mean']:.4f}, with k2 {err[True]:.4f},"
+          f" without {err[False]:.4f} deg; lens error {off[True]:.3f} / {off[False]:.3f} px;"
+          f" camera {np.round(cams[True].params, 4)}")
+    assert cams[True].model_name == "RADIAL" and cams[False].model_name == "SIMPLE_RADIAL"
+    assert results[True].groups[0].free == "all"
+    assert off[True] < 0.5 < off[False]
+    assert err[True] < 0.5 * err[False]

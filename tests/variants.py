@@ -2,6 +2,8 @@
 
 - ``distorted``: every image warped through one strongly distorted OPENCV camera, one COLMAP
   camera per image (COLMAP's default), focal lengths scattered by SfM-like noise;
+- ``radial``: every image warped through one RADIAL camera (k1, k2) that the model's shared
+  SIMPLE_RADIAL camera cannot express;
 - ``layouts``: half the images turned to portrait (a camera per image, both orientations),
   names in sub-folders with spaces and non-ASCII characters, and a database whose image,
   camera, rig and frame ids, camera models and parameters all differ from the model's;
@@ -91,19 +93,19 @@ def finish(root: Path, gt: pycolmap.Reconstruction) -> Path:
     return root
 
 
-def distorted(root: Path, seed: int = 0) -> Path:
-    """One strongly distorted OPENCV camera per image; images warped exactly through it."""
-    rng = np.random.default_rng(seed)
+def _warped(root: Path, cam: pycolmap.Camera) -> tuple[pycolmap.Reconstruction, dict[str, np.ndarray], list]:
+    """The bundled images warped exactly through ``cam`` into ``root/images``, the ground truth on
+    ``cam`` (one per image, ids the image's), the database's keypoints moved like the pixels, and
+    its verified geometries."""
     src = pycolmap.Reconstruction(str(BUNDLED / "gt"))
     kps, pairs = read_bundled_db()
-    cam = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0, *DISTORTION])
     # pixel of the distorted image -> pixel of the (pinhole) bundled image
     uu, vv = np.meshgrid(np.arange(320) + 0.5, np.arange(240) + 0.5)
     x = cam.cam_from_img(np.stack([uu.ravel(), vv.ravel()], 1))
     src_px = TRUE.img_from_cam(np.c_[x, np.ones(len(x))]) - 0.5  # cv2 pixel-centre convention
     map_x, map_y = (src_px[:, k].reshape(240, 320).astype(np.float32) for k in (0, 1))
     (root / "images").mkdir(parents=True)
-    gt, cameras, ids = pycolmap.Reconstruction(), {}, {}
+    gt = pycolmap.Reconstruction()
     for image in sorted(src.images.values(), key=lambda im: im.name):
         img = cv2.imread(str(BUNDLED / "images" / image.name))
         cv2.imwrite(str(root / "images" / image.name), cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR,
@@ -113,12 +115,22 @@ def distorted(root: Path, seed: int = 0) -> Path:
         gt.add_camera_with_trivial_rig(c)
         gt.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=c.camera_id, image_id=image.image_id),
                                         image.cam_from_world())
-        noisy = pycolmap.Camera(c.todict())  # the database's cameras: what SfM started from
-        noisy.params = np.r_[300.0 * (1 + rng.uniform(-0.01, 0.01)) * np.ones(2), 160.0, 120.0, np.zeros(4)]
-        cameras[image.name], ids[image.name] = noisy, image.image_id
         kp = kps[image.name].copy()  # bundled keypoints -> the same scene point in the distorted image
         kp[:, :2] = cam.img_from_cam(np.c_[TRUE.cam_from_img(kp[:, :2].astype(np.float64)), np.ones(len(kp))])
         kps[image.name] = kp
+    return gt, kps, pairs
+
+
+def distorted(root: Path, seed: int = 0) -> Path:
+    """One strongly distorted OPENCV camera per image; images warped exactly through it."""
+    rng = np.random.default_rng(seed)
+    cam = pycolmap.Camera(model="OPENCV", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0, *DISTORTION])
+    gt, kps, pairs = _warped(root, cam)
+    cameras, ids = {}, {}
+    for image in sorted(gt.images.values(), key=lambda im: im.name):
+        noisy = pycolmap.Camera(gt.cameras[image.camera_id].todict())  # the database's cameras: what SfM started from
+        noisy.params = np.r_[300.0 * (1 + rng.uniform(-0.01, 0.01)) * np.ones(2), 160.0, 120.0, np.zeros(4)]
+        cameras[image.name], ids[image.name] = noisy, image.image_id
     write_db(root / "database.db", cameras, ids, kps, pairs)
     model = finish(root, gt)
     rec = pycolmap.Reconstruction(str(model / "sparse" / "0"))  # SfM-like per-image focal noise in the model too
@@ -127,6 +139,29 @@ def distorted(root: Path, seed: int = 0) -> Path:
         p[:2] *= 1 + rng.uniform(-0.01, 0.01)
         c.params = p
     rec.write_binary(str(model / "sparse" / "0"))
+    return model
+
+
+RADIAL_TRUE = [300.0, 161.5, 119.0, -0.2, 0.3]  # RADIAL f cx cy k1 k2: -6 px at the corners; k1 alone fits it to 2 px
+
+
+def radial(root: Path) -> Path:
+    """Images warped through one RADIAL camera (k1, k2) that COLMAP's default SIMPLE_RADIAL cannot
+    express; the model and database have one shared SIMPLE_RADIAL camera (k 0, principal point at
+    the centre), as a single-camera COLMAP SfM would start it."""
+    gt, kps, pairs = _warped(root, pycolmap.Camera(model="RADIAL", width=320, height=240, params=RADIAL_TRUE))
+    start = pycolmap.Camera(model="SIMPLE_RADIAL", width=320, height=240, params=[300.0, 160.0, 120.0, 0.0],
+                            camera_id=1)
+    write_db(root / "database.db", {im.name: start for im in gt.images.values()},
+             {im.name: im.image_id for im in gt.images.values()}, kps, pairs)
+    model = finish(root, gt)
+    rec = pycolmap.Reconstruction(str(model / "sparse" / "0"))
+    out = pycolmap.Reconstruction()
+    out.add_camera_with_trivial_rig(start)
+    for image in rec.images.values():
+        out.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=1, image_id=image.image_id),
+                                         image.cam_from_world())
+    out.write_binary(str(model / "sparse" / "0"))
     return model
 
 
