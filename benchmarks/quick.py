@@ -24,6 +24,7 @@ HERE = Path(__file__).resolve().parent
 # script -> (arguments, with {work} for the scratch folder; text its output must hold). In this order:
 # mesh_dtu.py meshes the run dtu.py left.
 QUICK: dict[str, tuple[list[str], str]] = {
+    "camera_models.py": (["--quick"], "| RADIAL, all free |"),
     "curves.py": (["--quick", "--work", "{work}/curves"], "gate right in"),
     "dtu.py": (["--quick", "--work", "{work}/dtu", "--threads", "2"], "wrote"),
     "mesh_dtu.py": (["{work}/dtu/runs/U_it20", "--masks", "{work}/dtu/standin/mask", "--resolution", "64"],
