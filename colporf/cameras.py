@@ -75,16 +75,16 @@ class CameraGroup:
 
 def radial_k2(cam: pycolmap.Camera, add: bool) -> pycolmap.Camera:
     """A copy of ``cam`` with a second radial coefficient (SIMPLE_RADIAL -> RADIAL, likewise the
-    fisheye pair; k2 = 0 is the same projection), or (``add`` false) without it again where it is
-    still 0. COLMAP's default model has one radial term, which suits an incremental SfM that
-    starts from few views; a bundle adjustment of a whole model has the observations for two. On
-    DTU scan65 (49 views, 47k observations) SIMPLE_RADIAL fits k = 0.028 and leaves the poses
-    0.160 deg off the calibration; with k1, k2 (k2 = 0.53 from either start) they are 0.128."""
+    fisheye pair; k2 = 0 is the same projection), or (``add`` false) without it again. COLMAP's
+    default model has one radial term, which suits an incremental SfM that starts from few views;
+    a bundle adjustment of a whole model has the observations for two. On DTU scan65 (49 views,
+    47k observations) SIMPLE_RADIAL fits k = 0.028 and leaves the poses 0.160 deg off the
+    calibration; with k1, k2 (k2 = 0.53 from either start) they are 0.128."""
     out = pycolmap.Camera(cam.todict())
     simpler = {v: k for k, v in WITH_K2.items()}
     if add and cam.model_name in WITH_K2:
         out.model, out.params = getattr(pycolmap.CameraModelId, WITH_K2[cam.model_name]), [*cam.params, 0.0]
-    elif not add and cam.model_name in simpler and cam.params[-1] == 0.0:
+    elif not add and cam.model_name in simpler:
         out.model, out.params = getattr(pycolmap.CameraModelId, simpler[cam.model_name]), list(cam.params[:-1])
     return out
 

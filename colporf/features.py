@@ -27,7 +27,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
-from .cameras import (CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
+from .cameras import (WITH_K2, CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
                       invertible_fraction, onto_groups, photo_tags, physical_groups, radial_k2, regrouped,
                       set_freedom)
 from .config import FeatureConfig
@@ -205,9 +205,9 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its
     ``free`` says; the result has ``rec``'s layout and frame (a Sim(3) onto its camera centres),
     and no points. A group whose parameters run away (focal length, principal point beyond its
-    tolerance, or a distortion that stops being invertible) frees less (:data:`DEMOTE`) and the
-    BA is redone. The rig sensors (camera ids) in ``free_sensors`` refine their sensor_from_rig;
-    where rigs fix the scale, the alignment is rigid."""
+    tolerance, or a distortion that stops being invertible) frees less (a k2 it gained first,
+    then :data:`DEMOTE`) and the BA is redone. The rig sensors (camera ids) in ``free_sensors``
+    refine their sensor_from_rig; where rigs fix the scale, the alignment is rigid."""
     while True:
         grouped = regrouped(rec, groups)
         grouped.update_point_3d_errors()
@@ -225,11 +225,14 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
         if not bad:
             break
         for g, why in bad:
-            g.free = DEMOTE[g.free]
-            g.camera = radial_k2(g.camera, add=False)  # a k2 it may not refine is not written
+            if g.camera.model_name == WITH_K2.get(g.initial.model_name):  # k2 added by this stage goes first
+                g.camera, then = radial_k2(g.camera, add=False), "again without k2"
+            else:
+                g.free = DEMOTE[g.free]
+                then = ("its intrinsics stay fixed" if g.free == "none" else
+                        "again with focal length and principal point only")
             logger.warning("bundle adjustment: camera %d (%d images) ran away (%s); %s", g.camera_ids[0],
-                           len(g.image_ids), why, "its intrinsics stay fixed" if g.free == "none" else
-                           "again with focal length and principal point only")
+                           len(g.image_ids), why, then)
     out = apply_groups(rec, grouped, groups)
     ids = registered_ids(rec)
     src = np.stack([out.images[i].projection_center() for i in ids])

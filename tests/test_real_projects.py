@@ -12,12 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import pytest
 
-from colporf.cameras import turned
+from colporf.cameras import radial_k2, turned
 from colporf.config import FeatureConfig, RefineConfig
 from colporf.evaluate import evaluate
 from colporf.evidence import SANE_LOSS, evidence
-from colporf.features import adjust, densify
+from colporf.features import adjust, bundle_adjust, camera_groups, densify
 from colporf.refine import choose_feature_stage, load_scene
 from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
@@ -161,7 +162,7 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
 
 
-def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path):
+def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path, caplog: pytest.LogCaptureFixture):
     """Images through a RADIAL lens (k1 -0.2, k2 0.3), modelled by COLMAP's default SIMPLE_RADIAL:
     the feature stage's bundle adjustment adds k2 (features.radial_k2), recovers the lens and
     halves the rotation error of the same stage without it; the written camera is RADIAL."""
@@ -187,3 +188,12 @@ def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path):
     assert results[True].groups[0].free == "all"
     assert off[True] < 0.5 < off[False]
     assert err[True] < 0.5 * err[False]
+
+    # a camera that runs away gives up the k2 it gained first, then distortion, then everything
+    caplog.set_level("WARNING", logger="colporf")
+    groups = camera_groups(ws, ws.rec, "physical")
+    groups[0].free, groups[0].camera, groups[0].focal_tolerance = "all", radial_k2(groups[0].camera, True), 1e-12
+    bundle_adjust(results[False].rec, groups, 1, tmp_path / "log")
+    assert [m.split("; ")[-1] for m in caplog.messages if "ran away" in m] == [
+        "again without k2", "again with focal length and principal point only", "its intrinsics stay fixed"]
+    assert groups[0].free == "none" and groups[0].camera.model_name == "SIMPLE_RADIAL"
