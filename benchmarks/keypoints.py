@@ -35,7 +35,7 @@ import pycolmap
 
 import colporf.refine as cref
 from colporf.colmap_io import load_images, read_model
-from colporf.config import confs
+from colporf.config import apply_overrides, confs
 from colporf.evaluate import evaluate
 from colporf.evidence import evidence, heldout_distances
 from colporf.workspace import build_workspace, to_user_names
@@ -59,10 +59,10 @@ def score(rec: pycolmap.Reconstruction, ws, gt: pycolmap.Reconstruction | None) 
 
 
 def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, work: Path,
-              show_progress: bool, holdout: float = 0.1) -> list[dict]:
+              show_progress: bool, holdout: float = 0.1, overrides: tuple[str, ...] = ()) -> list[dict]:
     sparse, images_dir, database, gt_dir = paths(name, work)
     gt = read_model(gt_dir) if gt_dir is not None else None
-    conf = confs["default"]()
+    conf = apply_overrides(confs["default"](), list(overrides))
     conf.intrinsics.mode = intrinsics
     conf.features.densify = tracks == "dense"
     conf.keypoints.adjust = False
@@ -137,10 +137,13 @@ def fmt(v: float | None, spec: str) -> str:
 @click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-keypoints"), show_default=True)
 @click.option("--holdout", default=0.1, show_default=True,
               help="Share of the verified pairs held out (0: every pair fitted; the gates then use the database).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="colporf settings (e.g. features.radial_k2=false); keypoints.adjust, the descriptor,"
+                   " densify and intrinsics.mode are the benchmark's own.")
 @click.option("--quick", is_flag=True, help="The bundled scene, ncc only.")
 @click.option("--json-out", type=click.Path(path_type=Path))
-def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: Path, holdout: float, quick: bool,
-         json_out: Path | None) -> None:
+def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: Path, holdout: float,
+         overrides: tuple[str, ...], quick: bool, json_out: Path | None) -> None:
     from colporf.cli import setup_logging
 
     setup_logging(quiet=True, verbose=False)
@@ -150,7 +153,7 @@ def main(scenes: str, descriptors: str, tracks_arg: str, intrinsics: str, work: 
     for scene in scenes.split(","):
         for tracks in tracks_arg.split(","):
             rows += run_scene(scene, tracks, descriptors.split(","), intrinsics, work, show_progress=False,
-                              holdout=holdout)
+                              holdout=holdout, overrides=overrides)
             r0 = rows[-1]
             print(f"# {scene} ({tracks} tracks) done, peak RSS {r0['peak_rss_gib']:.2f} GiB", flush=True)
     print(f"{'scene':8} {'tracks':6} {'variant':16} {'rot deg':>8} {'held-out px':>11} {'s':>7} {'KA s':>6}"
