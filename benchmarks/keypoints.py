@@ -65,6 +65,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     conf = apply_overrides(confs["default"](), list(overrides))
     conf.intrinsics.mode = intrinsics
     conf.features.densify = tracks == "dense"
+    conf.features.user_tracks = False  # the tracks are this benchmark's own axis (--tracks)
     conf.keypoints.adjust = False
     conf.holdout = holdout
     root = work / (f"{name}_{tracks}_{intrinsics}" + (f"_holdout{holdout:g}" if holdout != 0.1 else ""))

@@ -59,6 +59,8 @@ class FeatureConfig:
     min_obs_distortion: int = 3000  # observations before distortion is freed too
     radial_k2: bool = True  # a SIMPLE_RADIAL camera whose distortion is freed gains k2 (written as RADIAL)
     bundle_adjust: bool = True  # pycolmap BA (intrinsics freed as intrinsics.mode says) first
+    user_tracks: bool = True  # with densify: the stage once more on the database's own matches, kept where the
+    # held-out pairs prefer it significantly (tank 0.868 -> 0.800 px held out; plain scene 0.43 -> 0.16 deg)
     max_rounds: int = 6  # BA + re-triangulation rounds, while the tracks grow by >= 2 %
     threads: int = 2  # CPU threads of the extraction, matching and BA
     refine_rigs: bool = False  # the BA also refines each multi-camera rig's non-reference sensor_from_rig

@@ -66,6 +66,7 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
 
 
 DENSE_DB = "database_dense.db"  # the feature stage's denser SIFT, in the run's feature folder
+USER_TRACKS = "user_tracks"  # the feature stage on the database's own matches: its stage and folder name
 CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
               "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
 
@@ -102,10 +103,13 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     stages[pick]["tracks_used"] = True
     feat = candidates[pick]
     start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
-    if not conf.keypoints.adjust:
-        return feat, start, ev_start
-    return keypoint_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages, folder, log,
-                          show_progress, images, image_ids)
+    if conf.keypoints.adjust:
+        feat, start, ev_start = keypoint_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
+                                               folder, log, show_progress, images, image_ids)
+    if f.densify and f.user_tracks:
+        feat, start, ev_start = user_tracks_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
+                                                  folder / USER_TRACKS, log, show_progress, images, image_ids)
+    return feat, start, ev_start
 
 
 def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev_in: Evidence, stages: dict,
@@ -151,6 +155,56 @@ def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
 
 
+def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
+                      ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
+                      show_progress: bool, images: ImageStore,
+                      image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """The feature stage once more on the database's own matches instead of the denser ones: the
+    bundle adjustment from the input, with the camera layout the held-out pairs ranked first, then
+    keypoint adjustment on those tracks (kept as :func:`keypoint_gate` decides). COLMAP's tracks
+    are fewer and stronger; where they serve the poses better than denser SIFT (tank: held-out
+    Sampson 0.800 px against 0.868 with the denser tracks and 0.947 with the input; the plain
+    scene: 0.16 deg against the input's 0.43, which the denser tracks could not show), they
+    replace the denser result if the held-out pairs' matches agree significantly better with them
+    (than with the denser result, or with the input where the denser result was refused) and the
+    database's matches pass the sanity bound. Denser first, because where the held-out pairs
+    cannot tell the two apart the denser tracks were the better ones on every scene with ground
+    truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
+    keypoint adjustment). Without held-out pairs, the database check against both."""
+    own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout)
+    ev = evidence(own.rec, ws, log)
+    entry: dict = {"layout": layout, "groups": [g.describe() for g in own.groups]}
+    if conf.keypoints.adjust:
+        folder.mkdir(exist_ok=True)
+        ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids)
+        ev_ka = evidence(ka.rec, ws, log)
+        inner: dict = {}
+        if keypoint_gate(ws, own.rec, ka.rec, ev_ka, ev, ev_in, stats, inner,
+                         "keypoint adjustment of the database's own matches"):
+            own, ev = ka, ev_ka
+        entry["keypoint_adjustment"] = inner["keypoint_adjustment"]
+    d = heldout_distances({"input": ws.rec, "before": start, "own_matches": own.rec}, ws.heldout)
+    if len(d["own_matches"]) >= 2:
+        kept = significantly_lower(d["own_matches"], d["before"]) and ev.sane(ev_in)
+        decided_by = "heldout"
+    else:
+        kept = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in)
+        decided_by = "evidence"
+    stages[USER_TRACKS] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
+                           "heldout_px": float(d["own_matches"].mean()) if decided_by == "heldout" else None,
+                           "heldout": heldout_summary(ws, d), **entry}
+    if kept:  # what the denser tracks gave is replaced: the summary lists what the output is made of
+        for k in (*CANDIDATES, "keypoint_adjustment"):
+            if stages.get(k, {}).get("kept"):
+                stages[k].update(kept=False, replaced_by=USER_TRACKS)
+    held = stages[USER_TRACKS]["heldout"]["sampson_px"]
+    (logger.info if kept else logger.warning)(
+        "feature stage on the database's own matches %s: the held-out pairs' matches give %s px with it, %s px"
+        " with the denser tracks' result, %s px with the input", "kept" if kept else "not kept",
+        *(f"{held[k]:.4f}" if held[k] is not None else "-" for k in ("own_matches", "before", "input")))
+    return (own, own.rec, ev) if kept else (feat, start, ev_start)
+
+
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                       image_ids: list[int]) -> tuple[FeatureResult, dict]:
@@ -177,7 +231,8 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 
 
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
-                  ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
+                  ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict,
+                  label: str = "keypoint adjustment") -> bool:
     """Keep the adjusted keypoints' cameras only if the held-out pairs' matches agree better with
     them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate;
     significantly better where ``start`` is the input) and the database's matches pass the sanity
@@ -198,8 +253,8 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     stages["keypoint_adjustment"] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
                                      "heldout": held}
     (logger.info if kept else logger.warning)(
-        "keypoint adjustment %s: the held-out pairs' matches give %s px with it, %s px without; the database's"
-        " matches %.3f px, against %.3f px with the input cameras", "kept" if kept else "not kept",
+        "%s %s: the held-out pairs' matches give %s px with it, %s px without; the database's matches %.3f px,"
+        " against %.3f px with the input cameras", label, "kept" if kept else "not kept",
         *(f"{v:.4f}" if v is not None else "-" for v in (held["sampson_px"]["with"], held["sampson_px"]["without"])),
         ev.mean_reprojection_error_px, ev_in.mean_reprojection_error_px)
     return kept
@@ -231,10 +286,11 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
     shutil.rmtree(model, ignore_errors=True)
     model.mkdir()
     feat.rec.write_binary(str(model))
-    private = feat.database.parent == run.feature  # the denser or adjusted database, else the workspace's
-    saved = {"database": feat.database.name if private else None, "groups": feat.groups, "log": feat.log,
-             "evidence": ev_start, "start_is_feature": start is feat.rec,
-             "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature_stage", "keypoint"))}}
+    private = feat.database.is_relative_to(run.feature)  # the denser or adjusted database, else the workspace's
+    saved = {"database": str(feat.database.relative_to(run.feature)) if private else None, "groups": feat.groups,
+             "log": feat.log, "evidence": ev_start, "start_is_feature": start is feat.rec,
+             "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature_stage", "keypoint",
+                                                                            USER_TRACKS))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
     logger.debug("checkpoint: feature stage saved")
     return feat, start, ev_start
@@ -276,16 +332,23 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                     image_ids: list[int]) -> FeatureResult | None:
-    """The decided feature stage (``start``, its layout and database) fitted again with the held-out
-    pairs matched in too, so the written cameras and points use every pair: holding 10 % out cost
+    """The decided feature stage (``start``, its layout and tracks) fitted again with the held-out
+    pairs in too, so the written cameras and points use every pair: holding 10 % out cost
     DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is
     left to judge it but the database's sanity bound; ``None`` where it fails that. Only for a
-    feature stage with held-out pairs and the denser database (``DENSE_DB`` in ``folder``: the
-    descriptors to match them with)."""
-    layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
-    database = with_heldout_pairs(ws, folder / DENSE_DB, folder / "database_all.db", conf.features, log,
-                                  show_progress)  # keypoint adjustment is then redone on the tracks of all pairs
-    if stages.get("keypoint_adjustment", {}).get("kept"):
+    feature stage with held-out pairs (``refittable`` in :func:`_refine`): the denser tracks get
+    the held-out pairs matched into their database (``DENSE_DB`` in ``folder``), the database's
+    own tracks take them from the user's matches (``Workspace.database_all``)."""
+    own = stages.get(USER_TRACKS, {}).get("kept", False)
+    if own:
+        layout, ka = stages[USER_TRACKS]["layout"], stages[USER_TRACKS].get("keypoint_adjustment", {})
+        database, folder = ws.database_all, folder / USER_TRACKS
+    else:
+        layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
+        ka = stages.get("keypoint_adjustment", {})
+        database = with_heldout_pairs(ws, folder / DENSE_DB, folder / "database_all.db", conf.features, log,
+                                      show_progress)
+    if ka.get("kept"):  # keypoint adjustment is redone on the tracks of all pairs
         adjusted, _ = adjust_keypoints(read_matches(database, image_ids), read_shapes(database, image_ids), images,
                                        image_ids, conf.keypoints, show_progress)
         write_adjusted(database, folder / "database_all_ka.db", adjusted)
@@ -409,7 +472,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
     check_finite(posed, "the joint optimisation")
     refittable = (conf.features.refit and bool(ws.heldout) and start is not ws.rec
-                  and (run.feature / DENSE_DB).is_file())
+                  and (stages.get(USER_TRACKS, {}).get("kept", False) or (run.feature / DENSE_DB).is_file()))
     decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
                                   tie_keeps=not refittable) else start
     timings["joint_stage"] = time.perf_counter() - t

@@ -282,6 +282,8 @@ class RunDir:
                     kept.append("the denser features matched so far")
                 if (self.feature / "database_ka.db").is_file():
                     kept.append("the adjusted keypoints")
+                if (self.feature / "user_tracks" / "database_ka.db").is_file():
+                    kept.append("the adjusted keypoints of the database's own matches")
             if self.joint.is_file():
                 kept.append("the joint optimisation's last checkpoint")
         for p in self.root.iterdir():

@@ -50,6 +50,7 @@ class Workspace:
     names: dict[int, str]  # image id -> the user's image name
     pairs: list[tuple[int, int]]  # image ids of the verified pairs written to ``database``
     heldout: list["HeldOutPair"] = field(default_factory=list)  # verified pairs kept out of ``database``
+    database_all: Path | None = None  # ``database`` with the held-out pairs too (the refit on all pairs)
 
 
 @dataclass
@@ -245,15 +246,29 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
             inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
             heldout.append(HeldOutPair(m1, m2, keypoints[m1][inl[:, 0], :2].astype(np.float64),
                                        keypoints[m2][inl[:, 1], :2].astype(np.float64)))
-    pairs = [p for p in pairs if (p[0], p[1]) not in held]
     ws_rec = pycolmap.Reconstruction(rec)
     for image_id, name in names.items():
         ws_rec.images[image_id].name = safe_name(image_id, name)
     path = root / "database.db"
+    _write_database(path, ws_rec, names, keypoints, [p for p in pairs if (p[0], p[1]) not in held])
+    path_all = path
+    if held:  # the user's own matches of every pair, for a feature stage on them refitted on all pairs
+        path_all = root / "database_all.db"
+        _write_database(path_all, ws_rec, names, keypoints, pairs)
+    logger.info("workspace: %d images, %d cameras, %d verified pairs from %s (%d more held out)", len(names),
+                len({ws_rec.images[i].camera_id for i in names}), len(pairs) - len(heldout), database, len(heldout))
+    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
+                     pairs=[(m1, m2) for m1, m2, _ in pairs if (m1, m2) not in held], heldout=heldout,
+                     database_all=path_all)
+
+
+def _write_database(path: Path, ws_rec: pycolmap.Reconstruction, names: dict[int, str],
+                    keypoints: dict[int, np.ndarray], pairs: list[tuple[int, int, object]]) -> None:
+    """A workspace database: the model's cameras, rigs, frames and images (safe names), the user's
+    keypoints and the verified geometries of ``pairs``."""
     db = pycolmap.Database.open(str(path))
     try:
-        used_cams = {ws_rec.images[i].camera_id for i in names}
-        for cam_id in sorted(used_cams):
+        for cam_id in sorted({ws_rec.images[i].camera_id for i in names}):
             db.write_camera(ws_rec.cameras[cam_id], use_camera_id=True)
         frame_ids = {ws_rec.images[i].frame_id for i in names}
         for rig_id in sorted({ws_rec.frames[f].rig_id for f in frame_ids}):
@@ -269,10 +284,6 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
             db.write_two_view_geometry(m1, m2, geom)
     finally:
         db.close()
-    logger.info("workspace: %d images, %d cameras, %d verified pairs from %s (%d more held out)", len(names),
-                len(used_cams), len(pairs), database, len(heldout))
-    return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
-                     pairs=[(m1, m2) for m1, m2, _ in pairs], heldout=heldout)
 
 
 def to_user_names(ws_rec: pycolmap.Reconstruction, names: dict[int, str]) -> pycolmap.Reconstruction:

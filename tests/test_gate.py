@@ -10,11 +10,12 @@ import numpy as np
 import pycolmap
 
 from colporf.cameras import physical_groups
-from colporf.colmap_io import read_matches, read_model
+from colporf.colmap_io import load_images, read_matches, read_model
+from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
 from colporf.evidence import Evidence, evidence, heldout_distances, significantly_lower
-from colporf.features import FeatureResult, bundle_adjust
-from colporf.refine import choose_feature_stage, keypoint_gate
+from colporf.features import FeatureResult, adjust, bundle_adjust
+from colporf.refine import USER_TRACKS, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
 from colporf.workspace import build_workspace, registered_ids, split_heldout, to_user_names
 from colporf.writer import triangulate
 
@@ -41,6 +42,7 @@ def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
     in_db = set(read_matches(ws.database, sorted(ws.names)).pairs)
     assert in_db and not {frozenset(p) for p in in_db} & {frozenset(p) for p in held}
     assert len(in_db) + len(held) == len(full.pairs)
+    assert len(read_matches(ws.database_all, sorted(ws.names)).pairs) == len(full.pairs)  # for the refit
     dist = heldout_distances({"sfm": ws.rec, **{f"{d}": perturb(pycolmap.Reconstruction(ws.rec), d, 0.0, 0)
                                                 for d in (0.02, 0.05, 0.2, 1.0)}}, ws.heldout)
     assert len({len(v) for v in dist.values()}) == 1  # the same matches for every candidate
@@ -74,6 +76,18 @@ def test_keypoint_gate_keeps_only_what_the_heldout_pairs_prefer(tmp_path: Path):
     assert not keypoint_gate(ws, worse, ws.rec, ev_lost, ev, ev, stats, stages)
 
 
+def shift_keypoints(database: Path, image_ids: list[int], dx: float) -> None:
+    """Every image's keypoints in ``database`` moved by ``dx`` px along x (a biased feature stage)."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        for i in image_ids:
+            kp = db.read_keypoints(i)
+            kp[:, 0] += dx
+            db.update_keypoints(i, kp.astype(np.float32))
+    finally:
+        db.close()
+
+
 def test_heldout_pairs_refuse_a_stage_that_fits_its_own_matches_better_and_the_truth_worse(tmp_path: Path):
     """Every third image's keypoints in the workspace database shifted by 1.5 px (what a biased
     feature stage gives): a bundle adjustment of the poses on them fits those matches better than
@@ -82,14 +96,7 @@ def test_heldout_pairs_refuse_a_stage_that_fits_its_own_matches_better_and_the_t
     rec = read_model(BUNDLED / "sparse" / "0")
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
     log, ids = tmp_path / "log", sorted(ws.names)
-    db = pycolmap.Database.open(str(ws.database))
-    try:
-        for i in ids[::3]:
-            kp = db.read_keypoints(i)
-            kp[:, 0] += 1.5
-            db.update_keypoints(i, kp.astype(np.float32))
-    finally:
-        db.close()
+    shift_keypoints(ws.database, ids[::3], 1.5)
     ev_in = evidence(ws.rec, ws, log)
     tri = triangulate(ws.rec, ws.database, ws.images, tmp_path / "tri", log)
     groups = physical_groups(tri, registered_ids(tri), {})  # intrinsics fixed: only the poses absorb the shift
@@ -107,3 +114,45 @@ def test_heldout_pairs_refuse_a_stage_that_fits_its_own_matches_better_and_the_t
                                      stages, log)
     assert chosen == "input" and stages["feature_stage"]["kept"] is False
     assert stages["feature_stage"]["heldout_px"] > stages["input"]["heldout_px"]
+
+
+def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_pairs_prefer_them(tmp_path: Path):
+    """The feature stage on the database's own matches (:func:`user_tracks_stage`) against a
+    result of other tracks. Where those other tracks are biased (every third image's keypoints
+    1.5 px off), the own matches' cameras are kept, the other stages are marked replaced, and
+    the refit on all pairs takes the held-out pairs from the user's matches. Where the database's
+    own keypoints are the biased ones, they are refused and the other result stays."""
+    rec, gt = read_model(BUNDLED / "sparse" / "0"), read_model(BUNDLED / "gt")
+    conf = RefineConfig()
+    err = lambda r, ws: evaluate(to_user_names(r, ws.names), gt)["rotation_deg"]["mean"]  # noqa: E731
+    results = {}
+    for biased in ("other", "own"):
+        ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / biased / "ws", holdout=0.1)
+        log, ids, folder = tmp_path / biased / "log", sorted(ws.names), tmp_path / biased / "feature"
+        folder.mkdir()
+        other_db = folder / "other.db"
+        other_db.write_bytes(ws.database.read_bytes())
+        shift_keypoints(other_db if biased == "other" else ws.database, ids[::3], 1.5)
+        other = adjust(ws, other_db, conf.intrinsics.mode, conf.features, log, False)
+        conf.keypoints.adjust = biased == "other"  # keypoint adjustment of the own matches: once is enough
+        images = load_images(ws.rec, ids, ws.images, conf.render.max_image_size, show_progress=False)
+        ev_in, ev_other = evidence(ws.rec, ws, log), evidence(other.rec, ws, log)
+        stages = {"feature_stage": {"kept": True, "tracks_used": True}}
+        feat, start, _ = user_tracks_stage(ws, conf, other, other.rec, ev_other, ev_in, "physical", stages,
+                                           folder / USER_TRACKS, log, False, images, ids)
+        own = stages[USER_TRACKS]
+        results[biased] = (err(other.rec, ws), err(start, ws), own["heldout"]["sampson_px"])
+        print(biased, results[biased])
+        if biased == "other":
+            assert own["kept"] and own["decided_by"] == "heldout" and start is feat.rec
+            assert feat.database == folder / USER_TRACKS / "database_ka.db"  # its keypoint adjustment kept
+            assert stages["feature_stage"]["kept"] is False and stages["feature_stage"]["replaced_by"] == USER_TRACKS
+            assert err(start, ws) < 0.5 * err(other.rec, ws)
+            refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, folder, log, False, images, ids)
+            assert refit is not None and stages["refit_all_pairs"]["kept"]
+            assert len(read_matches(refit.database, ids).pairs) == len(ws.pairs) + len(ws.heldout)
+            assert err(refit.rec, ws) < 0.5 * err(other.rec, ws)
+        else:
+            assert not own["kept"] and start is other.rec and feat is other
+            assert stages["feature_stage"]["kept"] and "replaced_by" not in stages["feature_stage"]
+            assert own["heldout"]["sampson_px"]["own_matches"] > own["heldout"]["sampson_px"]["before"]
