@@ -91,7 +91,7 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool)
     print("|---|---|---|---|---|---|")
     for r in rows:
         for k, (stage, st) in enumerate(r.get("stages", {}).items()):
-            e = st["evidence"]
+            e = st.get("evidence") or {"mean_reprojection_error_px": float("nan"), "observations": "-"}  # failed
             held = st.get("heldout_px")
             if held is None and "heldout" in st:  # keypoint adjustment and joint stage: their own figures
                 px = st["heldout"]["sampson_px"]

@@ -2,7 +2,8 @@
 
 Stages: check everything (model, database, images) and build the private workspace; feature
 stage (denser SIFT + bundle adjustment, candidates per camera layout, then keypoint adjustment and
-the bundle adjustment again); joint PoRF optimisation; re-triangulation. Every stage is decided on
+the bundle adjustment again; the same once more on the database's own matches); joint PoRF
+optimisation; re-triangulation. Every stage is decided on
 the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
 matches, triangulated with a stage's cameras, are a sanity bound.
 
@@ -80,7 +81,8 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     seen in too few images to refine its intrinsics with the evidence rule, every camera on its
     own with its own intrinsics freed (if that frees anything). The held-out pairs choose among
     them and the input (:func:`choose_feature_stage`). Then keypoint adjustment
-    (:func:`keypoint_stage`). The denser database grows in ``folder`` (an interrupted run
+    (:func:`keypoint_stage`), and the stage once more on the database's own matches
+    (:func:`user_tracks_stage`). The denser database grows in ``folder`` (an interrupted run
     continues it)."""
     f, mode = conf.features, conf.intrinsics.mode
     dense = densify(ws, f, folder / DENSE_DB, log, show_progress) if f.densify else ws.database
@@ -170,8 +172,14 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     database's matches pass the sanity bound. Denser first, because where the held-out pairs
     cannot tell the two apart the denser tracks were the better ones on every scene with ground
     truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
-    keypoint adjustment). Without held-out pairs, the database check against both."""
-    own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout)
+    keypoint adjustment). Without held-out pairs, the database check against both. A failure of
+    this optional candidate (no point triangulated, a non-finite result) leaves the run as it was."""
+    try:
+        own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout)
+    except ColporfError as e:
+        logger.warning("feature stage on the database's own matches not kept: %s", e)
+        stages[USER_TRACKS] = {"kept": False, "decided_by": "error", "error": str(e)}
+        return feat, start, ev_start
     ev = evidence(own.rec, ws, log)
     entry: dict = {"layout": layout, "groups": [g.describe() for g in own.groups]}
     if conf.keypoints.adjust:

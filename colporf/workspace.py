@@ -263,7 +263,7 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
 
 
 def _write_database(path: Path, ws_rec: pycolmap.Reconstruction, names: dict[int, str],
-                    keypoints: dict[int, np.ndarray], pairs: list[tuple[int, int, object]]) -> None:
+                    keypoints: dict[int, np.ndarray], pairs: Geometries) -> None:
     """A workspace database: the model's cameras, rigs, frames and images (safe names), the user's
     keypoints and the verified geometries of ``pairs``."""
     db = pycolmap.Database.open(str(path))

@@ -156,3 +156,23 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
             assert not own["kept"] and start is other.rec and feat is other
             assert stages["feature_stage"]["kept"] and "replaced_by" not in stages["feature_stage"]
             assert own["heldout"]["sampson_px"]["own_matches"] > own["heldout"]["sampson_px"]["before"]
+
+
+def test_a_failing_own_matches_stage_leaves_the_run_as_it_was(tmp_path: Path, monkeypatch):
+    """The second feature stage is optional: where it fails (no point triangulated), the denser
+    result stands and the report says why."""
+    import colporf.refine as cref
+    from colporf import ColporfError
+
+    def fails(*a, **kw):
+        raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
+
+    ws = build_workspace(read_model(BUNDLED / "sparse" / "0"), BUNDLED / "images", BUNDLED / "database.db",
+                         tmp_path / "ws", holdout=0.1)
+    feat, ev = FeatureResult(ws.rec, ws.database, []), Evidence(0.5, 100, 10)
+    monkeypatch.setattr(cref, "adjust", fails)
+    stages: dict = {}
+    out = user_tracks_stage(ws, RefineConfig(), feat, ws.rec, ev, ev, "physical", stages, tmp_path / "own",
+                            tmp_path / "log", False, None, sorted(ws.names))
+    assert out == (feat, ws.rec, ev)
+    assert stages[USER_TRACKS]["kept"] is False and "no 3D point" in stages[USER_TRACKS]["error"]
