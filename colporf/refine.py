@@ -172,8 +172,12 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     database's matches pass the sanity bound. Denser first, because where the held-out pairs
     cannot tell the two apart the denser tracks were the better ones on every scene with ground
     truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
-    keypoint adjustment). Without held-out pairs, the database check against both. A failure of
-    this optional candidate (no point triangulated, a non-finite result) leaves the run as it was."""
+    keypoint adjustment). Without held-out pairs it is not tried: the only other judge, the
+    database's matches, is what it fits. A failure of this optional candidate (no point
+    triangulated, a non-finite result) leaves the run as it was."""
+    if not ws.heldout:
+        stages[USER_TRACKS] = {"kept": False, "decided_by": "no held-out pairs"}
+        return feat, start, ev_start
     try:
         own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout)
     except ColporfError as e:
@@ -192,14 +196,9 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
             own, ev = ka, ev_ka
         entry["keypoint_adjustment"] = inner["keypoint_adjustment"]
     d = heldout_distances({"input": ws.rec, "before": start, "own_matches": own.rec}, ws.heldout)
-    if len(d["own_matches"]) >= 2:
-        kept = significantly_lower(d["own_matches"], d["before"]) and ev.sane(ev_in)
-        decided_by = "heldout"
-    else:
-        kept = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in)
-        decided_by = "evidence"
-    stages[USER_TRACKS] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
-                           "heldout_px": float(d["own_matches"].mean()) if decided_by == "heldout" else None,
+    kept = significantly_lower(d["own_matches"], d["before"]) and ev.sane(ev_in)
+    stages[USER_TRACKS] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout",
+                           "heldout_px": float(d["own_matches"].mean()) if len(d["own_matches"]) else None,
                            "heldout": heldout_summary(ws, d), **entry}
     if kept:  # what the denser tracks gave is replaced: the summary lists what the output is made of
         for k in (*CANDIDATES, "keypoint_adjustment"):

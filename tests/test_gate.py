@@ -176,3 +176,10 @@ def test_a_failing_own_matches_stage_leaves_the_run_as_it_was(tmp_path: Path, mo
                             tmp_path / "log", False, None, sorted(ws.names))
     assert out == (feat, ws.rec, ev)
     assert stages[USER_TRACKS]["kept"] is False and "no 3D point" in stages[USER_TRACKS]["error"]
+    # without held-out pairs it is not tried: the database's matches would judge it on what it fits
+    whole = build_workspace(read_model(BUNDLED / "sparse" / "0"), BUNDLED / "images", BUNDLED / "database.db",
+                            tmp_path / "whole")
+    stages = {}
+    assert user_tracks_stage(whole, RefineConfig(), feat, whole.rec, ev, ev, "physical", stages, tmp_path / "own",
+                             tmp_path / "log", False, None, sorted(whole.names)) == (feat, whole.rec, ev)
+    assert stages[USER_TRACKS] == {"kept": False, "decided_by": "no held-out pairs"}
