@@ -39,7 +39,7 @@ from .rigs import scale_fixed
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
 from .scene import Scene, build_scene
 from .trainer import TrainResult, train
-from .workspace import Workspace, build_workspace, to_user_names
+from .workspace import Workspace, build_workspace, to_user_names, with_user_heldout_pairs
 from .writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
                      updated_model)
 
@@ -345,11 +345,14 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
     left to judge it but the database's sanity bound; ``None`` where it fails that. Only for a
     feature stage with held-out pairs (``refittable`` in :func:`_refine`): the denser tracks get
     the held-out pairs matched into their database (``DENSE_DB`` in ``folder``), the database's
-    own tracks take them from the user's matches (``Workspace.database_all``)."""
+    own tracks take them from the user's matches
+    (:func:`colporf.workspace.with_user_heldout_pairs`)."""
     own = stages.get(USER_TRACKS, {}).get("kept", False)
     if own:
         layout, ka = stages[USER_TRACKS]["layout"], stages[USER_TRACKS].get("keypoint_adjustment", {})
-        database, folder = ws.database_all, folder / USER_TRACKS
+        folder = folder / USER_TRACKS
+        folder.mkdir(exist_ok=True)
+        database = with_user_heldout_pairs(ws, folder / "database_all.db")
     else:
         layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
         ka = stages.get("keypoint_adjustment", {})

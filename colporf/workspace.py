@@ -50,7 +50,6 @@ class Workspace:
     names: dict[int, str]  # image id -> the user's image name
     pairs: list[tuple[int, int]]  # image ids of the verified pairs written to ``database``
     heldout: list["HeldOutPair"] = field(default_factory=list)  # verified pairs kept out of ``database``
-    database_all: Path | None = None  # ``database`` with the held-out pairs too (the refit on all pairs)
 
 
 @dataclass
@@ -61,6 +60,7 @@ class HeldOutPair:
     image_id2: int
     uv1: np.ndarray
     uv2: np.ndarray
+    geometry: pycolmap.TwoViewGeometry | None = None  # as verified (:func:`with_user_heldout_pairs`)
 
 
 def split_heldout(pairs: list[tuple[int, int]], names: dict[int, str], fraction: float,
@@ -245,21 +245,32 @@ def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Pa
         if (m1, m2) in held:
             inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
             heldout.append(HeldOutPair(m1, m2, keypoints[m1][inl[:, 0], :2].astype(np.float64),
-                                       keypoints[m2][inl[:, 1], :2].astype(np.float64)))
+                                       keypoints[m2][inl[:, 1], :2].astype(np.float64), geom))
     ws_rec = pycolmap.Reconstruction(rec)
     for image_id, name in names.items():
         ws_rec.images[image_id].name = safe_name(image_id, name)
     path = root / "database.db"
     _write_database(path, ws_rec, names, keypoints, [p for p in pairs if (p[0], p[1]) not in held])
-    path_all = path
-    if held:  # the user's own matches of every pair, for a feature stage on them refitted on all pairs
-        path_all = root / "database_all.db"
-        _write_database(path_all, ws_rec, names, keypoints, pairs)
     logger.info("workspace: %d images, %d cameras, %d verified pairs from %s (%d more held out)", len(names),
                 len({ws_rec.images[i].camera_id for i in names}), len(pairs) - len(heldout), database, len(heldout))
     return Workspace(root=root, images=root / "images", database=path, rec=ws_rec, names=names,
-                     pairs=[(m1, m2) for m1, m2, _ in pairs if (m1, m2) not in held], heldout=heldout,
-                     database_all=path_all)
+                     pairs=[(m1, m2) for m1, m2, _ in pairs if (m1, m2) not in held], heldout=heldout)
+
+
+def with_user_heldout_pairs(ws: Workspace, out: Path) -> Path:
+    """``out``: a copy of the workspace database with the held-out pairs' verified matches written
+    back, for a feature stage on the user's own matches refitted on all pairs (only then: most runs
+    never need it)."""
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.copyfile(ws.database, tmp)
+    db = pycolmap.Database.open(str(tmp))
+    try:
+        for pair in ws.heldout:
+            db.write_two_view_geometry(pair.image_id1, pair.image_id2, pair.geometry)
+    finally:
+        db.close()
+    os.replace(tmp, out)
+    return out
 
 
 def _write_database(path: Path, ws_rec: pycolmap.Reconstruction, names: dict[int, str],

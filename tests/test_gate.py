@@ -16,7 +16,8 @@ from colporf.evaluate import evaluate, perturb
 from colporf.evidence import Evidence, evidence, heldout_distances, significantly_lower
 from colporf.features import FeatureResult, adjust, bundle_adjust
 from colporf.refine import USER_TRACKS, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
-from colporf.workspace import build_workspace, registered_ids, split_heldout, to_user_names
+from colporf.workspace import (build_workspace, registered_ids, split_heldout, to_user_names,
+                               with_user_heldout_pairs)
 from colporf.writer import triangulate
 
 from conftest import BUNDLED
@@ -42,7 +43,8 @@ def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
     in_db = set(read_matches(ws.database, sorted(ws.names)).pairs)
     assert in_db and not {frozenset(p) for p in in_db} & {frozenset(p) for p in held}
     assert len(in_db) + len(held) == len(full.pairs)
-    assert len(read_matches(ws.database_all, sorted(ws.names)).pairs) == len(full.pairs)  # for the refit
+    every = with_user_heldout_pairs(ws, tmp_path / "all.db")  # for the refit on all pairs
+    assert len(read_matches(every, sorted(ws.names)).pairs) == len(full.pairs)
     dist = heldout_distances({"sfm": ws.rec, **{f"{d}": perturb(pycolmap.Reconstruction(ws.rec), d, 0.0, 0)
                                                 for d in (0.02, 0.05, 0.2, 1.0)}}, ws.heldout)
     assert len({len(v) for v in dist.values()}) == 1  # the same matches for every candidate
