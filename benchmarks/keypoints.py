@@ -10,8 +10,10 @@ Per scene it builds colporf's workspace (10 % of the verified pairs held out), r
 without keypoint adjustment (``tracks=dense``: denser SIFT + BA, the default; ``user``: the BA on the
 database's own tracks), then, per descriptor, keypoint adjustment and the BA again on the adjusted
 keypoints, from where the first pass ended (``colporf.refine.adjusted_features``), and, for the first
-descriptor, the refit on all pairs of what the gates decided (``colporf.refine.refit_all_pairs``; the
-held-out pairs then have been fitted, so it has no held-out figure). Both candidates are
+descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.featuremetric``, judged by
+``colporf.refine.featuremetric_gate``) and the refit on all pairs of what the gates decided
+(``colporf.refine.refit_all_pairs``; the held-out pairs then have been fitted, so it has no held-out
+figure). Both candidates are
 scored whatever the gate decides: mean rotation error against the ground truth where there is one, and
 the held-out pairs' mean Sampson distance (px, capped at 4) everywhere; the gate's decision is
 printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
@@ -38,6 +40,7 @@ from colporf.colmap_io import load_images, read_model
 from colporf.config import apply_overrides, confs
 from colporf.evaluate import evaluate
 from colporf.evidence import evidence, heldout_distances
+from colporf.featuremetric import featuremetric_ba
 from colporf.workspace import build_workspace, to_user_names
 from curves import DTU_WORK, scene_paths
 
@@ -107,6 +110,18 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
                      "rotation_deg": score(ka.rec, ws, gt), "heldout_px": held["with"], "seconds": seconds,
                      "ka_seconds": stats["seconds"], "kept": kept, "ka": stats,
                      "gate": st["keypoint_adjustment"]["heldout"]})
+        if descriptor == descriptors[0]:  # the featuremetric BA of what the keypoint gate decided
+            decided = ka if kept else feat
+            t = time.perf_counter()
+            fba, fba_stats = featuremetric_ba(decided.rec, decided.database, images, ids, conf.keypoints,
+                                              conf.featuremetric, show_progress)
+            seconds, fm = time.perf_counter() - t, {}
+            fba_kept = cref.featuremetric_gate(ws, decided.rec, fba, evidence(fba, ws, log), ev_start, ev_in,
+                                               fba_stats, fm)
+            rows.append({"scene": name, "tracks": tracks, "variant": f"{'KA ' + descriptor if kept else 'no KA'} + FBA",
+                         "rotation_deg": score(fba, ws, gt),
+                         "heldout_px": fm[cref.FEATUREMETRIC]["heldout"]["sampson_px"]["with"],
+                         "seconds": seconds, "kept": fba_kept, "fba": fm[cref.FEATUREMETRIC]})
         if descriptor == descriptors[0] and conf.holdout > 0 and conf.features.densify:
             # the refit on all pairs (colporf.refine.refit_all_pairs) of what the gates decided
             decided, feat_decided = (ka.rec, ka) if kept else (start, feat)

@@ -83,6 +83,13 @@ class KeypointConfig:
 
 
 @dataclass
+class FeaturemetricConfig:
+    adjust: bool = False  # featuremetric BA of the decided feature stage (poses, points); kept if the held-out
+    # pairs prefer it
+    iters: int = 10  # Levenberg-Marquardt steps
+
+
+@dataclass
 class FieldConfig:
     kind: Literal["grid", "triplane", "mlp"] = "grid"  # dense multi-resolution grid, K-Planes tri-planes,
     # or the paper's NeuS MLP
@@ -147,6 +154,7 @@ class RefineConfig:
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
     keypoints: KeypointConfig = dataclasses.field(default_factory=KeypointConfig)
+    featuremetric: FeaturemetricConfig = dataclasses.field(default_factory=FeaturemetricConfig)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
@@ -217,6 +225,7 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "features.max_rounds": (1, 100), "features.threads": (1, 1024),
     "keypoints.patch": (3, 31), "keypoints.max_offset": (0.1, 16), "keypoints.iters": (1, 1000),
     "keypoints.cauchy": (1e-3, 10), "keypoints.min_contrast": (0, 1), "keypoints.chunk": (1, 10**7),
+    "featuremetric.iters": (1, 1000),
     "field.resolutions": (2, 1024), "field.channels": (1, 64), "field.plane_resolutions": (2, 8192),
     "field.plane_channels": (1, 64), "field.hidden": (1, 4096), "field.geo_features": (1, 1024),
     "field.coarse_to_fine": (0, 1), "field.sphere_radius": (0.01, 0.99), "field.init_variance": (-1, 1),

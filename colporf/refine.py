@@ -30,6 +30,7 @@ from .cameras import image_observations, invertible_fraction, set_freedom
 from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
+from .featuremetric import featuremetric_ba
 from .features import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
 from .geometry import rotation_angle_deg
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
@@ -111,6 +112,9 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     if f.densify and f.user_tracks:
         feat, start, ev_start = user_tracks_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
                                                   folder / USER_TRACKS, log, show_progress, images, image_ids)
+    if conf.featuremetric.adjust and start is not ws.rec:
+        feat, start, ev_start = featuremetric_stage(ws, conf, feat, ev_start, ev_in, stages, log, show_progress,
+                                                    images, image_ids)
     return feat, start, ev_start
 
 
@@ -212,6 +216,45 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     return (own, own.rec, ev) if kept else (feat, start, ev_start)
 
 
+FEATUREMETRIC = "featuremetric_ba"  # its stage name
+
+
+def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, ev_start: Evidence, ev_in: Evidence,
+                        stages: dict, log: Path, show_progress: bool, images: ImageStore,
+                        image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+    """Featuremetric BA (:func:`colporf.featuremetric.featuremetric_ba`) of the decided feature
+    stage, kept as :func:`featuremetric_gate` decides. Rigs are left out (one pose per image)."""
+    if any(len(frame.data_ids) > 1 for frame in feat.rec.frames.values()):
+        stages[FEATUREMETRIC] = {"kept": False, "decided_by": "rigs are not supported"}
+        return feat, feat.rec, ev_start
+    rec, stats = featuremetric_ba(feat.rec, feat.database, images, image_ids, conf.keypoints, conf.featuremetric,
+                                  show_progress)
+    ev = evidence(rec, ws, log)
+    if featuremetric_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages):
+        return FeatureResult(rec, feat.database, feat.groups, feat.log), rec, ev
+    return feat, feat.rec, ev_start
+
+
+def featuremetric_gate(ws: Workspace, before: pycolmap.Reconstruction, rec: pycolmap.Reconstruction, ev: Evidence,
+                       ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
+    """Keep the featuremetric BA's cameras only if the held-out pairs' matches agree better with
+    them than with ``before`` (a lower mean, as for keypoint adjustment: the feature stage it starts
+    from was itself significantly better than the input) and the database's matches pass the sanity
+    bound; without held-out pairs, the database check alone."""
+    d = heldout_distances({"input": ws.rec, "before": before, "with": rec}, ws.heldout)
+    if len(d["with"]) < 2:
+        kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
+    else:
+        kept, decided_by = bool(d["with"].mean() < d["before"].mean()) and ev.sane(ev_in), "heldout"
+    stages[FEATUREMETRIC] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
+                             "heldout": heldout_summary(ws, d)}
+    held = stages[FEATUREMETRIC]["heldout"]["sampson_px"]
+    (logger.info if kept else logger.warning)(
+        "featuremetric BA %s: the held-out pairs' matches give %s px with it, %s px without",
+        "kept" if kept else "not kept", *(f"{held[k]:.4f}" if held[k] is not None else "-" for k in ("with", "before")))
+    return kept
+
+
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                       image_ids: list[int]) -> tuple[FeatureResult, dict]:
@@ -296,7 +339,7 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
     private = feat.database.is_relative_to(run.feature)  # the denser or adjusted database, else the workspace's
     saved = {"database": str(feat.database.relative_to(run.feature)) if private else None, "groups": feat.groups,
              "log": feat.log, "evidence": ev_start, "start_is_feature": start is feat.rec,
-             "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature_stage", "keypoint",
+             "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature", "keypoint",
                                                                             USER_TRACKS))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
     logger.debug("checkpoint: feature stage saved")
@@ -364,6 +407,10 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
         write_adjusted(database, folder / "database_all_ka.db", adjusted)
         database = folder / "database_all_ka.db"
     refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start)
+    if stages.get(FEATUREMETRIC, {}).get("kept"):  # and the featuremetric BA on those tracks
+        rec, _ = featuremetric_ba(refit.rec, database, images, image_ids, conf.keypoints, conf.featuremetric,
+                                  show_progress)
+        refit = FeatureResult(rec, refit.database, refit.groups, refit.log)
     ev = evidence(refit.rec, ws, log)
     R = [np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in sorted(ws.names)])
          for rec in (start, refit.rec)]

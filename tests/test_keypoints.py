@@ -150,9 +150,10 @@ def test_plain_images_move_nothing(bundled):
     assert all(np.array_equal(adjusted[i], noisy.keypoints[i]) for i in ids)
 
 
-def test_benchmark_quick_mode_and_ka_helps_the_bundled_scene(tmp_path: Path):
+def test_benchmark_quick_mode_and_ka_and_fba_help_the_bundled_scene(tmp_path: Path):
     """benchmarks/keypoints.py --quick runs (so it cannot rot), and on the bundled scene's exact
-    ground truth the feature stage with keypoint adjustment ends with a lower rotation error."""
+    ground truth the feature stage with keypoint adjustment ends with a lower rotation error, and
+    the featuremetric BA after it lower still."""
     out = tmp_path / "rows.json"
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "keypoints.py"), "--quick", "--work", str(tmp_path),
                     "--json-out", str(out)], check=True, cwd=ROOT / "benchmarks")
@@ -160,3 +161,6 @@ def test_benchmark_quick_mode_and_ka_helps_the_bundled_scene(tmp_path: Path):
     print({k: r["rotation_deg"] for k, r in rows.items()})
     assert rows["KA ncc"]["rotation_deg"] < 0.7 * rows["no KA"]["rotation_deg"] < rows["input"]["rotation_deg"]
     assert rows["KA ncc"]["ka"]["keypoints_moved"] > 0.5 * rows["KA ncc"]["ka"]["keypoints_in_tracks"]
+    fba = rows["KA ncc + FBA"]
+    assert fba["rotation_deg"] < rows["KA ncc"]["rotation_deg"]
+    assert fba["fba"]["observations"] > 0.5 * rows["KA ncc"]["ka"]["keypoints_in_tracks"]

@@ -1,0 +1,65 @@
+"""Featuremetric BA on exact ground truth: the bundled scene's true poses, its SIFT keypoints
+triangulated with them, every pose then turned by a known angle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colporf.colmap_io import ImageStore, load_images
+from colporf.config import FeaturemetricConfig, KeypointConfig
+from colporf.evaluate import evaluate, perturb
+from colporf.featuremetric import featuremetric_ba
+from colporf.features import _solve
+from colporf.workspace import build_workspace, registered_ids
+from colporf.writer import triangulate
+from conftest import BUNDLED
+
+TURN = 0.1  # deg: every pose is turned this far about its centre (random axes)
+
+
+@pytest.fixture(scope="module")
+def turned(tmp_path_factory: pytest.TempPathFactory):
+    """The workspace, its images and the SIFT tracks triangulated with the true poses, then turned."""
+    tmp = tmp_path_factory.mktemp("fba")
+    gt = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    ws = build_workspace(gt, BUNDLED / "images", BUNDLED / "database.db", tmp / "ws")
+    ids = registered_ids(ws.rec)
+    images = load_images(ws.rec, ids, ws.images, 1600, show_progress=False)
+    tri = triangulate(ws.rec, ws.database, ws.images, tmp / "triangulation", tmp / "colmap.log")
+    return ws, ids, images, perturb(tri, TURN, 0.0, seed=0)
+
+
+def rotation_error(rec: pycolmap.Reconstruction, ws) -> float:
+    return evaluate(rec, ws.rec)["rotation_deg"]["mean"]
+
+
+def test_featuremetric_ba_beats_the_geometric_ba_on_sift_keypoints(turned):
+    """The geometric BA fits the SIFT keypoints' noise; the featuremetric one, where the images
+    agree, does not: on the same tracks and start it must end well below the geometric BA."""
+    ws, ids, images, start = turned
+    geometric = pycolmap.Reconstruction(start)
+    _solve(geometric, "none", set(), 2, set())  # poses and points, the true intrinsics fixed
+    out, stats = featuremetric_ba(start, ws.database, images, ids, KeypointConfig(), FeaturemetricConfig(),
+                                  show_progress=False)
+    errors = {k: rotation_error(r, ws) for k, r in (("start", start), ("geometric", geometric), ("fba", out))}
+    print(errors, stats)
+    assert errors["start"] == pytest.approx(TURN, rel=1e-6)
+    assert errors["fba"] < 0.6 * errors["geometric"] < 0.6 * TURN
+    assert stats["observations"] > 0.9 * sum(p.track.length() for p in start.points3D.values())
+    assert stats["cost_per_observation_after"] < 0.5 * stats["cost_per_observation_before"]
+    assert all(np.allclose(out.cameras[c].params, start.cameras[c].params) for c in start.cameras)
+
+
+def test_plain_images_leave_the_poses_as_they_are(turned):
+    """Images with no texture left (2 % contrast): no observation is usable, nothing moves."""
+    ws, ids, images, start = turned
+    pixels = images.pixels.astype(np.float64)
+    plain = ImageStore(np.round(128 + 0.02 * (pixels - pixels.mean())).astype(np.uint8), images.offsets,
+                       images.sizes, images.scale)
+    out, stats = featuremetric_ba(start, ws.database, plain, ids, KeypointConfig(), FeaturemetricConfig(),
+                                  show_progress=False)
+    assert stats["observations"] == 0 and stats["steps_accepted"] == 0
+    for i in ids:
+        assert np.allclose(out.images[i].cam_from_world().matrix(), start.images[i].cam_from_world().matrix())
