@@ -27,6 +27,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .cameras import CameraGroup
 from .colmap_io import ImageStore
 from .config import FeaturemetricConfig, KeypointConfig
 from .keypoints import Describer, Tracks, contrast, crop_radius, extract_windows, read_shapes, relative_warps
@@ -144,29 +145,54 @@ class _Problem:
         return f
 
 
-def _project(prob: _Problem, R: np.ndarray, t: np.ndarray, X: np.ndarray,
-             jacobian: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    """Window positions [n x 2] of every observation, which are in front of their camera, the
-    points in the camera frames [n x 3] and d xy / d X_cam [n x 2 x 3] (central differences)."""
+def _project(prob: _Problem, R: np.ndarray, t: np.ndarray, X: np.ndarray, cams: dict[int, pycolmap.Camera],
+             blocks: list[tuple[list[int], np.ndarray]] | None = None) -> tuple:
+    """Window positions [n x 2] of every observation, which are in front of their camera, and,
+    with ``blocks`` (the refined intrinsics: camera ids sharing them, parameter indices), the
+    points in the camera frames [n x 3], d xy / d X_cam [n x 2 x 3], d xy / d intrinsics
+    [n x 2 x P] and each of those P columns' index among the intrinsics (-1: none); central
+    differences."""
     Xc = np.einsum("nab,nb->na", R[prob.img], X[prob.pt]) + t[prob.img]
     uv = np.zeros((len(Xc), 2))
-    J = np.zeros((len(Xc), 2, 3)) if jacobian else None
+    jac = blocks is not None
+    width = max((len(idx) for _, idx in blocks), default=0) if jac else 0
+    J, Jk, col = np.zeros((len(Xc), 2, 3)), np.zeros((len(Xc), 2, width)), np.full((len(Xc), width), -1)
+    offsets, where = 0, {}
+    for cam_ids, idx in blocks or ():
+        where.update({c: (offsets, idx) for c in cam_ids})
+        offsets += len(idx)
     for k, image_id in enumerate(prob.image_ids):
         sel = np.flatnonzero(prob.img == k)
         if not len(sel):
             continue
-        cam = prob.rec.cameras[prob.rec.images[image_id].camera_id]
+        cam_id = prob.rec.images[image_id].camera_id
+        cam = cams[cam_id]
         uv[sel] = cam.img_from_cam(Xc[sel], check_cheirality=False)
-        if jacobian:
-            h = 1e-5 * np.abs(Xc[sel, 2:3]).clip(1e-9)
-            for a in range(3):
-                e = np.zeros(3)
-                e[a] = 1.0
-                J[sel, :, a] = (cam.img_from_cam(Xc[sel] + h * e, check_cheirality=False)
-                                - cam.img_from_cam(Xc[sel] - h * e, check_cheirality=False)) / (2 * h)
-    if jacobian:
-        J /= prob.scale[:, :, None]  # full-resolution px -> stored (window) px
-    return prob.window_xy(uv), Xc[:, 2] > 0, Xc, J
+        if not jac:
+            continue
+        h = 1e-5 * np.abs(Xc[sel, 2:3]).clip(1e-9)
+        for a in range(3):
+            e = np.zeros(3)
+            e[a] = 1.0
+            J[sel, :, a] = (cam.img_from_cam(Xc[sel] + h * e, check_cheirality=False)
+                            - cam.img_from_cam(Xc[sel] - h * e, check_cheirality=False)) / (2 * h)
+        if cam_id in where:
+            base, idx = where[cam_id]
+            moved = pycolmap.Camera(cam.todict())
+            for m, q in enumerate(idx):
+                params = cam.params.copy()
+                hq = 1e-6 * max(abs(params[q]), 1.0)
+                params[q] += hq
+                moved.params = params
+                plus = moved.img_from_cam(Xc[sel], check_cheirality=False)
+                params[q] -= 2 * hq
+                moved.params = params
+                Jk[sel, :, m] = (plus - moved.img_from_cam(Xc[sel], check_cheirality=False)) / (2 * hq)
+                col[sel, m] = base + m
+    xy = prob.window_xy(uv)
+    if not jac:
+        return xy, Xc[:, 2] > 0
+    return xy, Xc[:, 2] > 0, Xc, J / prob.scale[:, :, None], Jk / prob.scale[:, :, None], col  # -> stored px
 
 
 def _cost(prob: _Problem, xy: np.ndarray, front: np.ndarray, c2: float,
@@ -182,84 +208,125 @@ def _cost(prob: _Problem, xy: np.ndarray, front: np.ndarray, c2: float,
     return float(rho[prob.usable].sum()), r, valid / (1 + r2 / c2), J, valid
 
 
-def _step(prob: _Problem, R, t, X, lam: float, c2: float) -> tuple[np.ndarray, np.ndarray]:
-    """One damped Gauss-Newton step (pose increments [N x 6], point increments [M x 3])."""
-    xy, front, Xc, Jxy = _project(prob, R, t, X, jacobian=True)
+def _step(prob: _Problem, R: np.ndarray, t: np.ndarray, X: np.ndarray, cams: dict[int, pycolmap.Camera],
+          blocks: list[tuple[list[int], np.ndarray]], lam: float, c2: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                        np.ndarray]:
+    """One damped Gauss-Newton step: pose increments [N x 6], intrinsics increments [P], point
+    increments [M x 3]. The camera side (poses, then intrinsics) is solved on the points' Schur
+    complement."""
+    xy, front, Xc, Jxy, Jk, col = _project(prob, R, t, X, cams, blocks)
     _, r, w, Jd, valid = _cost(prob, xy, front, c2, jacobian=True)
     w = np.where(valid, w, 0.0)
     H = w[:, None, None] * np.einsum("nda,ndb->nab", Jd, Jd)  # [n x 2 x 2] per-observation information
     g = w[:, None] * np.einsum("nda,nd->na", Jd, r)
-    Jc = Jxy @ np.concatenate([-_skew(Xc), np.broadcast_to(np.eye(3), Xc.shape + (3,))], 2)  # [n x 2 x 6]
+    N, M, P = len(prob.image_ids), len(prob.point_ids), sum(len(idx) for _, idx in blocks)
+    n_cam = 6 * N + P
+    # camera-side columns of each observation: its pose's 6, then its camera's intrinsics (padding -> a dummy)
+    Jc = np.concatenate([Jxy @ np.concatenate([-_skew(Xc), np.broadcast_to(np.eye(3), Xc.shape + (3,))], 2), Jk], 2)
+    cc = np.concatenate([6 * prob.img[:, None] + np.arange(6), np.where(col >= 0, 6 * N + col, n_cam)], 1)
     Jp = Jxy @ R[prob.img]  # [n x 2 x 3]
-    N, M = len(prob.image_ids), len(prob.point_ids)
-    HJc, HJp = H @ Jc, H @ Jp
-    U = np.zeros((N, 6, 6))
-    np.add.at(U, prob.img, Jc.transpose(0, 2, 1) @ HJc)
+    U = Jc.transpose(0, 2, 1) @ H @ Jc  # [n x q x q]
+    q = Jc.shape[2]
+    Umat = sp.coo_matrix((U.ravel(), (np.repeat(cc, q, 1).ravel(), np.tile(cc, (1, q)).ravel())),
+                         shape=(n_cam + 1, n_cam + 1)).toarray()[:n_cam, :n_cam]
+    gc = np.bincount(cc.ravel(), np.einsum("nab,na->nb", Jc, g).ravel(), minlength=n_cam + 1)[:n_cam]
     V = np.zeros((M, 3, 3))
-    np.add.at(V, prob.pt, Jp.transpose(0, 2, 1) @ HJp)
-    gc = np.zeros((N, 6))
-    np.add.at(gc, prob.img, np.einsum("nab,na->nb", Jc, g))
+    np.add.at(V, prob.pt, Jp.transpose(0, 2, 1) @ H @ Jp)
     gp = np.zeros((M, 3))
     np.add.at(gp, prob.pt, np.einsum("nab,na->nb", Jp, g))
-    Wo = Jc.transpose(0, 2, 1) @ HJp  # [n x 6 x 3]
+    Wo = Jc.transpose(0, 2, 1) @ H @ Jp  # [n x q x 3]
+    rows = np.repeat(cc[:, :, None], 3, 2)
+    cols = np.repeat((3 * prob.pt[:, None, None] + np.arange(3)[None, None, :]), q, 1)
+    W = sp.csr_matrix((Wo.ravel(), (rows.ravel(), cols.ravel())), shape=(n_cam + 1, 3 * M))[:n_cam]
     eye3 = np.eye(3)
-    Vd = V + lam * np.diagonal(V, axis1=1, axis2=2)[:, :, None] * eye3 + 1e-12 * eye3
-    Vinv = np.linalg.inv(Vd)
-    rows = (6 * prob.img[:, None, None] + np.arange(6)[None, :, None]).repeat(3, 2)
-    cols = (3 * prob.pt[:, None, None] + np.arange(3)[None, None, :]).repeat(6, 1)
-    W = sp.csr_matrix((Wo.ravel(), (rows.ravel(), cols.ravel())), shape=(6 * N, 3 * M))
+    Vinv = np.linalg.inv(V + lam * np.diagonal(V, axis1=1, axis2=2)[:, :, None] * eye3 + 1e-12 * eye3)
     Vinv_sp = sp.bsr_matrix((Vinv, np.arange(M), np.arange(M + 1)), shape=(3 * M, 3 * M)).tocsr()
     WV = W @ Vinv_sp
-    Ud = sp.block_diag(list(U + lam * np.diagonal(U, axis1=1, axis2=2)[:, :, None] * np.eye(6)))
-    S = (Ud - WV @ W.T).toarray()
-    rhs = -gc.ravel() + WV @ gp.ravel()
-    dc = np.zeros(6 * N)
+    S = Umat + lam * np.diag(np.diag(Umat)) - (WV @ W.T).toarray()
+    rhs = -gc + WV @ gp.ravel()
+    dc = np.zeros(n_cam)
     free = slice(6, None)  # the first image's pose is the gauge
-    S_free = S[free, free] + 1e-12 * np.eye(6 * N - 6)
-    dc[free] = np.linalg.solve(S_free, rhs[free])
+    dc[free] = np.linalg.solve(S[free, free] + 1e-12 * np.eye(n_cam - 6), rhs[free])
     dp = (Vinv @ (-gp - (W.T @ dc).reshape(M, 3))[..., None])[..., 0]
-    return dc.reshape(N, 6), dp
+    return dc[:6 * N].reshape(N, 6), dc[6 * N:], dp
+
+
+def _with_intrinsics(cams: dict[int, pycolmap.Camera], blocks: list[tuple[list[int], np.ndarray]],
+                     dk: np.ndarray) -> dict[int, pycolmap.Camera]:
+    out = dict(cams)
+    base = 0
+    for cam_ids, idx in blocks:
+        for c in cam_ids:
+            cam = pycolmap.Camera(cams[c].todict())
+            params = cam.params.copy()
+            params[idx] += dk[base:base + len(idx)]
+            cam.params = params
+            out[c] = cam
+        base += len(idx)
+    return out
+
+
+def intrinsics_blocks(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> list[tuple[list[int], np.ndarray]]:
+    """What the featuremetric BA refines of the intrinsics: for each camera group that the
+    geometric BA refined and whose members share their parameters as they are (no turned member),
+    the member cameras and the parameter indices it freed (focal length and principal point, and
+    the distortion where ``all``)."""
+    blocks = []
+    for g in groups:
+        if g.free == "none" or any(g.turns.get(c) for c in g.camera_ids):
+            continue
+        cam = rec.cameras[g.camera_ids[0]]
+        idx = [*cam.focal_length_idxs(), *cam.principal_point_idxs()]
+        if g.free == "all":
+            idx += list(cam.extra_params_idxs())
+        blocks.append((list(g.camera_ids), np.array(sorted(idx), np.int64)))
+    return blocks
 
 
 def featuremetric_ba(rec: pycolmap.Reconstruction, database: Path, images: ImageStore, image_ids: list[int],
-                     kconf: KeypointConfig, conf: FeaturemetricConfig,
-                     show_progress: bool) -> tuple[pycolmap.Reconstruction, dict]:
-    """``rec`` with its poses and points refined on the featuremetric cost (its cameras as they are),
-    and the figures for the report. ``database`` holds the SIFT frames of ``rec``'s keypoints (the
-    windows' warps); ``images`` are the stored images, in ``image_ids`` order."""
+                     kconf: KeypointConfig, conf: FeaturemetricConfig, show_progress: bool,
+                     blocks: list[tuple[list[int], np.ndarray]] = ()) -> tuple[pycolmap.Reconstruction, dict]:
+    """``rec`` with its poses, points and the intrinsics in ``blocks`` (:func:`intrinsics_blocks`;
+    none: the cameras as they are) refined on the featuremetric cost, and the figures for the
+    report. ``database`` holds the SIFT frames of ``rec``'s keypoints (the windows' warps);
+    ``images`` are the stored images, in ``image_ids`` order."""
     t0 = time.perf_counter()
     prob = _Problem(rec, database, images, image_ids, kconf, show_progress)
+    blocks = list(blocks)
     c2 = kconf.cauchy ** 2
     R = np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in image_ids])
     t = np.stack([rec.images[i].cam_from_world().translation for i in image_ids])
     X = np.stack([rec.points3D[p].xyz for p in prob.point_ids]) if prob.point_ids else np.zeros((0, 3))
+    cams = {c: pycolmap.Camera(cam.todict()) for c, cam in rec.cameras.items()}
     n_obs = int(prob.usable.sum())
-    cost0 = cost = _cost(prob, *_project(prob, R, t, X, jacobian=False)[:2], c2)[0] if n_obs else 0.0
+    cost0 = cost = _cost(prob, *_project(prob, R, t, X, cams), c2)[0] if n_obs else 0.0
     lam, accepted = 1e-4, 0
     bar = tqdm(range(conf.iters if n_obs else 0), desc="featuremetric BA", unit="step", disable=not show_progress,
                dynamic_ncols=True)
     for _ in bar:
-        dc, dp = _step(prob, R, t, X, lam, c2)
+        dc, dk, dp = _step(prob, R, t, X, cams, blocks, lam, c2)
         dR = _exp(dc[:, :3])
-        R_new, t_new, X_new = dR @ R, np.einsum("nab,nb->na", dR, t) + dc[:, 3:], X + dp
-        xy, front, _, _ = _project(prob, R_new, t_new, X_new, jacobian=False)
-        new = _cost(prob, xy, front, c2)[0]
+        trial = (dR @ R, np.einsum("nab,nb->na", dR, t) + dc[:, 3:], X + dp, _with_intrinsics(cams, blocks, dk))
+        new = _cost(prob, *_project(prob, *trial), c2)[0]
         if new < cost:
-            R, t, X, cost, lam, accepted = R_new, t_new, X_new, new, lam * 0.3, accepted + 1
+            (R, t, X, cams), cost, lam, accepted = trial, new, lam * 0.3, accepted + 1
         else:
             lam *= 10
         bar.set_postfix(cost=f"{cost / n_obs:.4f}")
     bar.close()
     out = pycolmap.Reconstruction(rec)
+    for c, cam in cams.items():
+        out.cameras[c].params = cam.params
     for k, image_id in enumerate(image_ids):
         image = out.images[image_id]
         out.frames[image.frame_id].set_cam_from_world(
             image.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R[k]), t[k]))
     for j, pid in enumerate(prob.point_ids):
         out.points3D[pid].xyz = X[j]
-    xy = _project(prob, R, t, X, jacobian=False)[0]
+    xy = _project(prob, R, t, X, cams)[0]
     shift = np.linalg.norm((xy - prob.xy0) * prob.scale, axis=1)[prob.usable]
     stats = {"observations": n_obs, "points": len(prob.point_ids), "steps_accepted": accepted,
+             "intrinsics_refined": [c for cam_ids, _ in blocks for c in cam_ids],
              "cost_per_observation_before": cost0 / max(n_obs, 1), "cost_per_observation_after": cost / max(n_obs, 1),
              "projection_to_keypoint_px_median": float(np.median(shift)) if len(shift) else 0.0,
              "seconds": time.perf_counter() - t0}

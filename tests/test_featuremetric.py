@@ -3,15 +3,19 @@ triangulated with them, every pose then turned by a known angle."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pycolmap
 import pytest
 
 from colporf.colmap_io import ImageStore, load_images
-from colporf.config import FeaturemetricConfig, KeypointConfig
+from colporf.config import FeaturemetricConfig, KeypointConfig, RefineConfig
 from colporf.evaluate import evaluate, perturb
+from colporf.evidence import evidence
 from colporf.featuremetric import featuremetric_ba
-from colporf.features import _solve
+from colporf.features import FeatureResult, _solve
+from colporf.refine import FEATUREMETRIC, featuremetric_stage
 from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED
@@ -63,3 +67,31 @@ def test_plain_images_leave_the_poses_as_they_are(turned):
     assert stats["observations"] == 0 and stats["steps_accepted"] == 0
     for i in ids:
         assert np.allclose(out.images[i].cam_from_world().matrix(), start.images[i].cam_from_world().matrix())
+
+
+def test_the_held_out_pairs_keep_the_featuremetric_ba_where_it_helps(tmp_path: Path):
+    """In refine, the featuremetric BA of the turned poses is kept (the held-out pairs' matches,
+    which it never saw, agree better with it) and its figures go into the stage record; on images
+    with no texture left nothing moves, so nothing is kept."""
+    gt = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    ws = build_workspace(gt, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
+    ids = registered_ids(ws.rec)
+    images = load_images(ws.rec, ids, ws.images, 1600, show_progress=False)
+    log = tmp_path / "colmap.log"
+    start = perturb(triangulate(ws.rec, ws.database, ws.images, tmp_path / "triangulation", log), TURN, 0.0, seed=0)
+    feat, conf, ev_in = FeatureResult(start, ws.database, []), RefineConfig(), evidence(ws.rec, ws, log)
+    pixels = images.pixels.astype(np.float64)
+    plain = ImageStore(np.round(128 + 0.02 * (pixels - pixels.mean())).astype(np.uint8), images.offsets,
+                       images.sizes, images.scale)
+    for store, expect in ((images, True), (plain, False)):
+        stages: dict = {}
+        out, rec, _ = featuremetric_stage(ws, conf, feat, evidence(start, ws, log), ev_in, stages, log, False, store,
+                                          ids)
+        entry = stages[FEATUREMETRIC]
+        print(entry["heldout"], rotation_error(rec, ws))
+        assert entry["kept"] is expect and entry["decided_by"] == "heldout"
+        assert (out.rec is rec) and (rec is not start) is expect
+        if expect:
+            held = entry["heldout"]["sampson_px"]
+            assert held["with"] < held["before"]
+            assert rotation_error(rec, ws) < 0.3 * TURN
