@@ -67,7 +67,10 @@ def test_report_is_complete(default_refine: dict):
     assert held["pairs"] > 5 and held["matches"] > 500
     assert joint["decided_by"] == "heldout"
     px = held["sampson_px"]
-    assert joint["kept"] or px["joint"] > px["start"] or px["joint"] > px["input"]
+    # a refusal has a reason: worse than its start or the input, or, where the feature stage is refitted on all
+    # pairs (tie_keeps false), not significantly better than its start; a kept one is not worse than the input
+    assert joint["kept"] or not joint["tie_keeps"] or px["joint"] > px["start"] or px["joint"] > px["input"]
+    assert not joint["kept"] or px["joint"] <= px["input"]
     assert px["start"] < px["input"]  # the feature stage undid the perturbation
     summary = report["summary"]
     assert summary["stages_kept"][0] == "feature_stage" and summary["cameras_regrouped"] == []
