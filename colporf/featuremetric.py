@@ -11,8 +11,9 @@ The descriptor depends on the parameters only through the 2-D projection, so eac
 step is a geometric BA step with a 2 x 2 information matrix per observation (w J_d^T J_d: the
 window's texture decides how much, and in which direction, an observation constrains); it is
 solved with the points eliminated (Schur complement) and a Levenberg-Marquardt damping. Poses
-and points move; the intrinsics stay as the geometric BA left them. One image's pose is the
-gauge; the scale's direction is held by the damping. Multi-camera rigs are not handled.
+and points move, and, where asked, the intrinsics the geometric BA freed (measured worse on DTU
+scan65 and the bundled scene, so not by default). One image's pose is the gauge; the scale's
+direction is held by the damping. Multi-camera rigs are not handled.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from . import logger
 from .cameras import CameraGroup
 from .colmap_io import ImageStore
 from .config import FeaturemetricConfig, KeypointConfig
-from .keypoints import Describer, Tracks, contrast, crop_radius, extract_windows, read_shapes, relative_warps
+from .keypoints import (MAX_AFFINE, Describer, Tracks, contrast, crop_radius, extract_windows, read_shapes,
+                        relative_warps)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -114,7 +116,6 @@ class _Problem:
         """Each observation's affine window correction (what the SIFT frames miss of the warp between
         the views; KA's, here against the point's reference), folded into ``warps``; its position
         stays. Gauss-Newton on the A columns of the descriptor Jacobian, bounded like KA's."""
-        from .keypoints import MAX_AFFINE
         target = self.reference[self.pt]
         with torch.no_grad():
             for sl in self.chunks():
@@ -266,13 +267,14 @@ def _with_intrinsics(cams: dict[int, pycolmap.Camera], blocks: list[tuple[list[i
     return out
 
 
-def intrinsics_blocks(rec: pycolmap.Reconstruction, groups: list[CameraGroup]) -> list[tuple[list[int], np.ndarray]]:
-    """What the featuremetric BA refines of the intrinsics: for each camera group that the
-    geometric BA refined and whose members share their parameters as they are (no turned member),
-    the member cameras and the parameter indices it freed (focal length and principal point, and
-    the distortion where ``all``)."""
+def intrinsics_blocks(rec: pycolmap.Reconstruction, groups: list[CameraGroup],
+                      conf: FeaturemetricConfig) -> list[tuple[list[int], np.ndarray]]:
+    """What the featuremetric BA refines of the intrinsics (nothing unless ``conf.intrinsics``):
+    for each camera group that the geometric BA refined and whose members share their parameters
+    as they are (no turned member), the member cameras and the parameter indices it freed (focal
+    length and principal point, and the distortion where ``all``)."""
     blocks = []
-    for g in groups:
+    for g in groups if conf.intrinsics else ():
         if g.free == "none" or any(g.turns.get(c) for c in g.camera_ids):
             continue
         cam = rec.cameras[g.camera_ids[0]]

@@ -30,7 +30,7 @@ from .cameras import image_observations, invertible_fraction, set_freedom
 from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
 from .config import RefineConfig, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
-from .featuremetric import featuremetric_ba
+from .featuremetric import featuremetric_ba, intrinsics_blocks
 from .features import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
 from .geometry import rotation_angle_deg
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
@@ -228,7 +228,7 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
         stages[FEATUREMETRIC] = {"kept": False, "decided_by": "rigs are not supported"}
         return feat, feat.rec, ev_start
     rec, stats = featuremetric_ba(feat.rec, feat.database, images, image_ids, conf.keypoints, conf.featuremetric,
-                                  show_progress)
+                                  show_progress, intrinsics_blocks(feat.rec, feat.groups, conf.featuremetric))
     ev = evidence(rec, ws, log)
     if featuremetric_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages):
         return FeatureResult(rec, feat.database, feat.groups, feat.log), rec, ev
@@ -409,7 +409,7 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
     refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start)
     if stages.get(FEATUREMETRIC, {}).get("kept"):  # and the featuremetric BA on those tracks
         rec, _ = featuremetric_ba(refit.rec, database, images, image_ids, conf.keypoints, conf.featuremetric,
-                                  show_progress)
+                                  show_progress, intrinsics_blocks(refit.rec, refit.groups, conf.featuremetric))
         refit = FeatureResult(rec, refit.database, refit.groups, refit.log)
     ev = evidence(refit.rec, ws, log)
     R = [np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in sorted(ws.names)])

@@ -9,11 +9,12 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colporf.cameras import CameraGroup
 from colporf.colmap_io import ImageStore, load_images
 from colporf.config import FeaturemetricConfig, KeypointConfig, RefineConfig
 from colporf.evaluate import evaluate, perturb
 from colporf.evidence import evidence
-from colporf.featuremetric import featuremetric_ba
+from colporf.featuremetric import featuremetric_ba, intrinsics_blocks
 from colporf.features import FeatureResult, _solve
 from colporf.refine import FEATUREMETRIC, featuremetric_stage
 from colporf.workspace import build_workspace, registered_ids
@@ -54,6 +55,27 @@ def test_featuremetric_ba_beats_the_geometric_ba_on_sift_keypoints(turned):
     assert stats["observations"] > 0.9 * sum(p.track.length() for p in start.points3D.values())
     assert stats["cost_per_observation_after"] < 0.5 * stats["cost_per_observation_before"]
     assert all(np.allclose(out.cameras[c].params, start.cameras[c].params) for c in start.cameras)
+
+
+def test_the_intrinsics_a_group_frees_are_all_that_moves_of_its_camera(turned):
+    """With ``featuremetric.intrinsics`` the group's freed parameters (here focal length and principal
+    point of the true camera) move with the poses, the rest of the camera stays, and the poses still
+    end well below the turn."""
+    ws, ids, images, start = turned
+    cam_id = next(iter(start.cameras))
+    group = CameraGroup([cam_id], ids, start.cameras[cam_id], free="focal-pp")
+    blocks = intrinsics_blocks(start, [group], FeaturemetricConfig(intrinsics=True))
+    assert intrinsics_blocks(start, [group], FeaturemetricConfig()) == []
+    out, stats = featuremetric_ba(start, ws.database, images, ids, KeypointConfig(), FeaturemetricConfig(),
+                                  show_progress=False, blocks=blocks)
+    before, after = start.cameras[cam_id].params, out.cameras[cam_id].params
+    freed = blocks[0][1]
+    print(blocks, before, after, rotation_error(out, ws))
+    assert stats["intrinsics_refined"] == [cam_id]
+    assert not np.allclose(after[freed], before[freed], rtol=0, atol=1e-9)
+    assert np.allclose(np.delete(after, freed), np.delete(before, freed))
+    assert np.allclose(after[freed], ws.rec.cameras[cam_id].params[freed], rtol=2e-3, atol=0.5)
+    assert rotation_error(out, ws) < 0.3 * TURN  # 0.0196 deg: freeing true intrinsics costs some accuracy
 
 
 def test_plain_images_leave_the_poses_as_they_are(turned):
