@@ -40,7 +40,7 @@ from colporf.colmap_io import load_images, read_model
 from colporf.config import apply_overrides, confs
 from colporf.evaluate import evaluate
 from colporf.evidence import evidence, heldout_distances
-from colporf.featuremetric import featuremetric_ba
+from colporf.featuremetric import featuremetric_ba, intrinsics_blocks
 from colporf.workspace import build_workspace, to_user_names
 from curves import DTU_WORK, scene_paths
 
@@ -114,7 +114,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
             decided = ka if kept else feat
             t = time.perf_counter()
             fba, fba_stats = featuremetric_ba(decided.rec, decided.database, images, ids, conf.keypoints,
-                                              conf.featuremetric, show_progress)
+                                              conf.featuremetric, show_progress,
+                                              intrinsics_blocks(decided.rec, decided.groups, conf.featuremetric))
             seconds, fm = time.perf_counter() - t, {}
             fba_kept = cref.featuremetric_gate(ws, decided.rec, fba, evidence(fba, ws, log), ev_start, ev_in,
                                                fba_stats, fm)
