@@ -85,7 +85,7 @@ class KeypointConfig:
 @dataclass
 class FeaturemetricConfig:
     adjust: bool = False  # featuremetric BA of the decided feature stage (poses, points), kept if the held-out
-    # pairs prefer it; off: on real images it changed nothing measurable (DTU scan65 +0.4 %, README)
+    # pairs prefer it; off: little on real images (default refine on DTU scan65 0.1284 -> 0.1265 deg, README)
     iters: int = 10  # Levenberg-Marquardt steps
     intrinsics: bool = False  # also the intrinsics the geometric BA freed (DTU scan65 0.1399 -> 0.1448 deg with them)
 
