@@ -2,9 +2,9 @@
 
 Stages: check everything (model, database, images) and build the private workspace; feature
 stage (denser SIFT + bundle adjustment, candidates per camera layout, then keypoint adjustment and
-the bundle adjustment again; the same once more on the database's own matches); joint PoRF
-optimisation; re-triangulation. Every stage is decided on
-the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
+the bundle adjustment again; the same once more on the database's own matches; opt-in, the
+featuremetric BA); joint PoRF optimisation; refit on all pairs; re-triangulation. Every stage is
+decided on the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
 matches, triangulated with a stage's cameras, are a sanity bound.
 
 OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,

@@ -66,8 +66,8 @@ STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
                "feature_stage_cameras_apart": "feature stage (cameras apart)",
                "feature_stage_own_intrinsics": "feature stage (cameras apart, own intrinsics)",
                "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage",
-               "user_tracks": "feature stage on the database's own matches", "featuremetric_ba": "featuremetric bundle adjustment",
-               "refit_all_pairs": "refit on all pairs"}
+               "user_tracks": "feature stage on the database's own matches",
+               "featuremetric_ba": "featuremetric bundle adjustment", "refit_all_pairs": "refit on all pairs"}
 
 
 def summary_line(summary: dict) -> str:
