@@ -13,10 +13,9 @@ keypoints, from where the first pass ended (``colporf.refine.adjusted_features``
 descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.featuremetric``, judged by
 ``colporf.refine.featuremetric_gate``) and the refit on all pairs of what the gates decided
 (``colporf.refine.refit_all_pairs``; the held-out pairs then have been fitted, so it has no held-out
-figure). Both candidates are
-scored whatever the gate decides: mean rotation error against the ground truth where there is one, and
-the held-out pairs' mean Sampson distance (px, capped at 4) everywhere; the gate's decision is
-printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
+figure). Both candidates are scored whatever the gate decides: mean rotation error against the
+ground truth where there is one, and the held-out pairs' mean Sampson distance (px, capped at 4)
+everywhere; the gate's decision is printed beside them. Scenes: ``bundled`` (examples/scene), ``plain`` (benchmarks/plain_scene.py, built
 into --work), ``dtu`` (DTU scan65 protocol U, from benchmarks/dtu.py's cache: run ``dtu.py --rows none``
 once), ``dtu_gtK`` (the same SfM poses with the calibration's PINHOLE intrinsics; with ``--intrinsics
 none`` they stay fixed), ``tank`` and ``mouse`` (../shared/data/real, no ground truth). The joint stage
@@ -119,7 +118,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
             seconds, fm = time.perf_counter() - t, {}
             fba_kept = cref.featuremetric_gate(ws, decided.rec, fba, evidence(fba, ws, log), ev_start, ev_in,
                                                fba_stats, fm)
-            rows.append({"scene": name, "tracks": tracks, "variant": f"{'KA ' + descriptor if kept else 'no KA'} + FBA",
+            label = f"KA {descriptor}" if kept else "no KA"
+            rows.append({"scene": name, "tracks": tracks, "variant": f"{label} + FBA",
                          "rotation_deg": score(fba, ws, gt),
                          "heldout_px": fm[cref.FEATUREMETRIC]["heldout"]["sampson_px"]["with"],
                          "seconds": seconds, "kept": fba_kept, "fba": fm[cref.FEATUREMETRIC]})
