@@ -16,10 +16,10 @@ descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.fe
 figure). Both candidates are scored whatever the gate decides: mean rotation error against the
 ground truth where there is one, and the held-out pairs' mean Sampson distance (px, capped at 4)
 everywhere; the gate's decision is printed beside them. Scenes: ``bundled`` (examples/scene),
-``plain`` (benchmarks/plain_scene.py, built into --work), ``dtu`` (DTU scan65 protocol U, from benchmarks/dtu.py's cache: run ``dtu.py --rows none``
-once), ``dtu_gtK`` (the same SfM poses with the calibration's PINHOLE intrinsics; with ``--intrinsics
-none`` they stay fixed), ``tank`` and ``mouse`` (../shared/data/real, no ground truth). The joint stage
-is not run.
+``plain`` (benchmarks/plain_scene.py, built into --work), ``dtu`` (DTU scan65 protocol U, from
+benchmarks/dtu.py's cache: run ``dtu.py --rows none`` once), ``dtu_gtK`` (the same SfM poses with the
+calibration's PINHOLE intrinsics; with ``--intrinsics none`` they stay fixed), ``tank`` and ``mouse``
+(../shared/data/real, no ground truth). The joint stage is not run.
 """
 
 from __future__ import annotations
