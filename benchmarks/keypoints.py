@@ -11,7 +11,7 @@ without keypoint adjustment (``tracks=dense``: denser SIFT + BA, the default; ``
 database's own tracks), then, per descriptor, keypoint adjustment and the BA again on the adjusted
 keypoints, from where the first pass ended (``colporf.refine.adjusted_features``), and, for the first
 descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.featuremetric``, judged by
-``colporf.refine.featuremetric_gate``) and the refit on all pairs of what the gates decided
+``colporf.refine.keypoint_gate``) and the refit on all pairs of what the gates decided
 (``colporf.refine.refit_all_pairs``; the held-out pairs then have been fitted, so it has no held-out
 figure). Both candidates are scored whatever the gate decides: mean rotation error against the
 ground truth where there is one, and the held-out pairs' mean Sampson distance (px, capped at 4)
@@ -116,8 +116,8 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
                                               conf.featuremetric, show_progress,
                                               intrinsics_blocks(decided.rec, decided.groups, conf.featuremetric))
             seconds, fm = time.perf_counter() - t, {}
-            fba_kept = cref.featuremetric_gate(ws, decided.rec, fba, evidence(fba, ws, log), ev_start, ev_in,
-                                               fba_stats, fm)
+            fba_kept = cref.keypoint_gate(ws, decided.rec, fba, evidence(fba, ws, log), ev_start, ev_in, fba_stats,
+                                          fm, "featuremetric BA", cref.FEATUREMETRIC)
             label = f"KA {descriptor}" if kept else "no KA"
             rows.append({"scene": name, "tracks": tracks, "variant": f"{label} + FBA",
                          "rotation_deg": score(fba, ws, gt),

@@ -223,36 +223,17 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
                         stages: dict, log: Path, show_progress: bool, images: ImageStore,
                         image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Featuremetric BA (:func:`colporf.featuremetric.featuremetric_ba`) of the decided feature
-    stage, kept as :func:`featuremetric_gate` decides. Rigs are left out (one pose per image)."""
+    stage, kept as :func:`keypoint_gate` decides (a lower held-out mean: the feature stage it starts
+    from was itself significantly better than the input). Rigs are left out (one pose per image)."""
     if any(len(frame.data_ids) > 1 for frame in feat.rec.frames.values()):
         stages[FEATUREMETRIC] = {"kept": False, "decided_by": "rigs are not supported"}
         return feat, feat.rec, ev_start
     rec, stats = featuremetric_ba(feat.rec, feat.database, images, image_ids, conf.keypoints, conf.featuremetric,
                                   show_progress, intrinsics_blocks(feat.rec, feat.groups, conf.featuremetric))
     ev = evidence(rec, ws, log)
-    if featuremetric_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages):
+    if keypoint_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages, "featuremetric BA", FEATUREMETRIC):
         return FeatureResult(rec, feat.database, feat.groups, feat.log), rec, ev
     return feat, feat.rec, ev_start
-
-
-def featuremetric_gate(ws: Workspace, before: pycolmap.Reconstruction, rec: pycolmap.Reconstruction, ev: Evidence,
-                       ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict) -> bool:
-    """Keep the featuremetric BA's cameras only if the held-out pairs' matches agree better with
-    them than with ``before`` (a lower mean, as for keypoint adjustment: the feature stage it starts
-    from was itself significantly better than the input) and the database's matches pass the sanity
-    bound; without held-out pairs, the database check alone."""
-    d = heldout_distances({"input": ws.rec, "before": before, "with": rec}, ws.heldout)
-    if len(d["with"]) < 2:
-        kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
-    else:
-        kept, decided_by = bool(d["with"].mean() < d["before"].mean()) and ev.sane(ev_in), "heldout"
-    stages[FEATUREMETRIC] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
-                             "heldout": heldout_summary(ws, d)}
-    held = stages[FEATUREMETRIC]["heldout"]["sampson_px"]
-    (logger.info if kept else logger.warning)(
-        "featuremetric BA %s: the held-out pairs' matches give %s px with it, %s px without",
-        "kept" if kept else "not kept", *(f"{held[k]:.4f}" if held[k] is not None else "-" for k in ("with", "before")))
-    return kept
 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
@@ -282,8 +263,8 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict,
-                  label: str = "keypoint adjustment") -> bool:
-    """Keep the adjusted keypoints' cameras only if the held-out pairs' matches agree better with
+                  label: str = "keypoint adjustment", name: str = "keypoint_adjustment") -> bool:
+    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs' matches agree better with
     them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate;
     significantly better where ``start`` is the input) and the database's matches pass the sanity
     bound. Moving keypoints lowers the reprojection error of the moved keypoints by construction,
@@ -292,7 +273,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     varied on DTU scan65, the plain and the bundled scene); of the others, two were gains it would
     refuse and four losses it would keep, the largest (+0.06 deg, without the affine window
     correction) at 0.0004 px of held-out difference. Without held-out pairs, the database check
-    alone."""
+    alone. The featuremetric BA's cameras are judged the same way."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = heldout_summary(ws, d)
     if len(d["with"]) < 2:
@@ -300,8 +281,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     else:
         lower = significantly_lower if start is ws.rec else lambda a, b: bool(a.mean() < b.mean())
         kept, decided_by = lower(d["with"], d["without"]) and ev.sane(ev_in), "heldout"
-    stages["keypoint_adjustment"] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by,
-                                     "heldout": held}
+    stages[name] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by, "heldout": held}
     (logger.info if kept else logger.warning)(
         "%s %s: the held-out pairs' matches give %s px with it, %s px without; the database's matches %.3f px,"
         " against %.3f px with the input cameras", label, "kept" if kept else "not kept",

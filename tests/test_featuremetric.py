@@ -115,5 +115,5 @@ def test_the_held_out_pairs_keep_the_featuremetric_ba_where_it_helps(tmp_path: P
         assert (out.rec is rec) and (rec is not start) is expect
         if expect:
             held = entry["heldout"]["sampson_px"]
-            assert held["with"] < held["before"]
+            assert held["with"] < held["without"]
             assert rotation_error(rec, ws) < 0.3 * TURN
