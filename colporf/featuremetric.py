@@ -67,6 +67,7 @@ class _Problem:
             pt += [len(self.point_ids)] * len(elements)
             self.point_ids.append(pid)
         self.img, self.kp, self.pt = np.array(img, np.int64), np.array(kp, np.int64), np.array(pt, np.int64)
+        self.by_image = [np.flatnonzero(self.img == k) for k in range(len(image_ids))]  # observations per image
         xy_all = {i: np.array([q.xy for q in rec.images[i].points2D]) for i in image_ids}
         self.uv0 = np.stack([xy_all[image_ids[k]][j] for k, j in zip(self.img, self.kp)]) if len(img) else \
             np.zeros((0, 2))
@@ -162,8 +163,7 @@ def _project(prob: _Problem, R: np.ndarray, t: np.ndarray, X: np.ndarray, cams: 
     for cam_ids, idx in blocks or ():
         where.update({c: (offsets, idx) for c in cam_ids})
         offsets += len(idx)
-    for k, image_id in enumerate(prob.image_ids):
-        sel = np.flatnonzero(prob.img == k)
+    for image_id, sel in zip(prob.image_ids, prob.by_image):
         if not len(sel):
             continue
         cam_id = prob.rec.images[image_id].camera_id
