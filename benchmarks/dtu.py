@@ -286,13 +286,13 @@ def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, s
             "grid_dx_dy_median": [[dx, dy, m] for (dx, dy), m in sorted(grid.items())]}
 
 
-def run_row(key: str, iters: int, device: str, work: Path, data: Path, starts: dict[str, tuple[Path, Path]],
+def run_row(key: str, iters: int | None, device: str, work: Path, data: Path, starts: dict[str, tuple[Path, Path]],
             gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
     """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
     import torch
     from colporf.config import confs
 
-    row, out = ROWS[key], work / "runs" / f"{key}_it{iters}"
+    row, out = ROWS[key], work / "runs" / f"{key}_it{'default' if iters is None else iters}"
     record_path = out.parent / f"{out.name}.json"
     if record_path.is_file() and out.is_dir() and not rerun:
         return json.loads(record_path.read_text())
@@ -306,7 +306,7 @@ def run_row(key: str, iters: int, device: str, work: Path, data: Path, starts: d
     model_dir, database = starts[row.start]
     traj, report, wall = refine_logged(conf, model_dir, data / "images", out, database, gt_rec, sys.stderr.isatty())
     res = evaluate(read_model(out), gt_rec)
-    record = {"row": key, "label": row.label, "config": asdict(row), "iters": iters, "wall_s": wall,
+    record = {"row": key, "label": row.label, "config": asdict(row), "iters": report["settings"]["iters"], "wall_s": wall,
               "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
               "feature_stage_s": report["timings_s"]["before_training"], "time_to_deg": time_to(traj, (0.2, 0.16)),
               "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
@@ -390,7 +390,8 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
     """DTU scan65: COLMAP, BA baselines and colporf rows against the calibration (mean errors)."""
     import torch
     from colporf.cli import setup_logging
-    from colporf.config import confs
+    from colporf.config import confs, joint_budget
+    from colporf.refine import pick_device
 
     setup_logging(quiet=False, verbose=False)
     torch.set_num_threads(threads)
@@ -398,10 +399,12 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
         [] if rows_arg == "none" else [k.strip() for k in rows_arg.split(",")]
     if bad := [k for k in keys if k not in ROWS]:
         raise click.BadParameter(f"unknown rows {bad}; choose from {list(ROWS)}", param_hint="--rows")
-    iters = iters or (QUICK_ITERS if quick else SHORT_ITERS if short else confs["default"]().iters)
+    iters = iters or (QUICK_ITERS if quick else SHORT_ITERS if short else None)  # None: colporf's default
     data = write_standin(work / "standin") if quick else DATA
-    mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode: rows {','.join(keys) or 'none'} at {iters} iterations each"
-    click.echo(f"== {mode} (colporf default {confs['default']().iters}; short budgets are not converged)")
+    budget = "colporf's default budget" if iters is None else f"{iters} iterations each"
+    mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode: rows {','.join(keys) or 'none'} at {budget}"
+    click.echo(f"== {mode} (default on {device}: {joint_budget(confs['default'](), pick_device(device).type)} iterations after the"
+               f" feature stage; short budgets are not converged)")
 
     t0 = time.perf_counter()
     sfm_timing = build_sfm(work, data / "images")
@@ -434,7 +437,7 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
 
     records = []
     for key in keys:
-        click.echo(f"== {ROWS[key].label}, {iters} iterations")
+        click.echo(f"== {ROWS[key].label}, {budget}")
         try:
             r = run_row(key, iters, device, work, data, starts, gt_rec, rerun)
         except ColporfError as e:

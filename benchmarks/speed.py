@@ -93,11 +93,13 @@ def time_preset(name: str, conf: RefineConfig, scene, device: torch.device, iter
 def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, work: Path, bar: float) -> dict:
     traj, report, wall = refine_logged(conf, project / "sparse" / "0", project / "images", work / "out",
                                        project / "database.db", gt, show_progress=False)
-    hit = time_to(traj, (bar,))[f"{bar:g}"]
+    final = evaluate(read_model(work / "out"), gt)["rotation_deg"]["mean"]  # the output, whatever the gates kept
     shutil.rmtree(work / "out")
-    return {"start_deg": traj[0]["rotation_deg"] if traj else None, "final_deg": traj[-1]["rotation_deg"] if traj else None,
-            "iters": conf.iters, "wall_s": wall, "feature_stage_s": report["timings_s"]["before_training"],
-            "hit": hit}
+    hit = time_to(traj, (bar,))[f"{bar:g}"]
+    if hit is None and not traj and final <= bar:  # no joint iterations: the bar is reached when the run ends
+        hit = {"wall_s": wall, "iteration": 0}
+    return {"final_deg": final, "iters": report["settings"]["iters"], "wall_s": wall,
+            "feature_stage_s": report["timings_s"]["before_training"], "hit": hit}
 
 
 @click.command()

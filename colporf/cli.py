@@ -90,7 +90,9 @@ def main() -> None:
 @click.option("--database", type=PathArg, help="COLMAP database (default: ../../database.db or ../database.db).")
 @click.option("--preset", type=click.Choice(list(confs)), default="default", show_default=True,
               help="'paper' uses the NeuS MLP field of the paper (slow; for comparisons).")
-@click.option("--iters", type=click.IntRange(min=1), help="Training iterations (default from the preset).")
+@click.option("--iters", type=click.IntRange(min=0),
+              help="Joint-optimisation iterations (default: 5000 on CUDA; on CPU 0 after the feature stage, where"
+                   " it was measured not to pay, 500 without one; 0 skips it).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--pose-model", type=click.Choice(["porf", "per-frame"]), default="porf", show_default=True)
 @click.option("--refine-intrinsics", type=click.Choice(["none", "focal-pp", "all"]), default="all",

@@ -142,8 +142,7 @@ class LossConfig:
 
 @dataclass
 class RefineConfig:
-    iters: int = 500  # joint-optimisation iterations: ~2 min for 49 images at 800x600 on 2 CPU cores
-    # (DTU scan65, row U: 0.188-0.192 deg; 1000 iterations gave 0.164-0.168 in 3.7 min)
+    iters: int | None = None  # joint-optimisation iterations; None: the device's default (joint_budget)
     seed: int = 0
     holdout: float = 0.1  # share of the verified pairs that no stage sees: the joint stage is dropped if their
     # matches agree significantly better with the cameras it started from (0: decided on the other matches)
@@ -168,6 +167,24 @@ class RefineConfig:
         """Whether the joint stage reads the start model's track observations (track rays or the
         pose preconditioner); gathering them walks every keypoint of every image."""
         return self.render.track_rays > 0 or self.pose.precondition
+
+
+CUDA_ITERS = 5000  # the paper's curves (PoRF + epipolar) are flat after 5k of its 50k iterations
+CPU_ITERS = 500  # on CPU, where the joint stage is the only refinement (--no-feature-stage)
+CPU_ITERS_AFTER_FEATURES = 0  # on CPU after the feature stage: not run. Measured (issues 9, 19): at
+# 500-5000 iterations on 2 cores it ends within -0.4 % .. +0 % of its start on DTU scan65 and the
+# held-out gate refused it on every scene of the default refine (bundled, DTU, plain, tank, mouse),
+# while it took 40-50 % of the run's time
+
+
+def joint_budget(conf: RefineConfig, device_type: str) -> int:
+    """The joint optimisation's iterations: ``conf.iters`` where set, else the paper's budget on
+    CUDA and, on CPU, none after the feature stage (the smallest budget that is not wasted time)."""
+    if conf.iters is not None:
+        return conf.iters
+    if device_type == "cuda":
+        return CUDA_ITERS
+    return CPU_ITERS_AFTER_FEATURES if conf.features.bundle_adjust else CPU_ITERS
 
 
 def paper() -> RefineConfig:
@@ -199,22 +216,26 @@ def apply_overrides(conf: RefineConfig, items: list[str]) -> RefineConfig:
         if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
             raise ColporfError(f"--set {item!r}: unknown setting {key!r}")
         current = getattr(target, name)
+        if current is None:  # an optional setting left to its default: typed by its hint's other type
+            kind = next(t for t in typing.get_args(typing.get_type_hints(type(target))[name]) if t is not type(None))
+        else:
+            kind = type(current)
         try:
             if isinstance(current, bool):
                 value: Any = {"true": True, "false": False, "1": True, "0": False}[raw.lower()]
             elif isinstance(current, tuple):  # comma list of numbers; empty string for ()
                 value = tuple(float(v) if "." in v or "e" in v.lower() else int(v) for v in raw.split(",") if v)
             else:
-                value = type(current)(raw)
+                value = kind(raw)
         except (ValueError, KeyError):
-            raise ColporfError(f"--set {item!r}: {raw!r} is not a valid {type(current).__name__}") from None
+            raise ColporfError(f"--set {item!r}: {raw!r} is not a valid {kind.__name__}") from None
         setattr(target, name, value)
     return validate(conf)
 
 
 INF = math.inf
 BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every element
-    "iters": (1, INF), "seed": (0, 2**63 - 1), "holdout": (0, 0.5), "warmup": (0, INF), "log_every": (1, INF),
+    "iters": (0, INF), "seed": (0, 2**63 - 1), "holdout": (0, 0.5), "warmup": (0, INF), "log_every": (1, INF),
     "checkpoint_every": (0, INF),
     "pose.hidden": (1, 4096), "pose.layers": (0, 16), "pose.alpha": (1e-9, 1), "pose.lr": (0, 1),
     "pose.average": (0, 1), "pose.start": (0, 0.99), "pose.precondition_pad": (1e-6, 1e6),

@@ -28,7 +28,7 @@ import torch
 from . import ColporfError, logger
 from .cameras import image_observations, invertible_fraction, set_freedom
 from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
-from .config import RefineConfig, validate
+from .config import RefineConfig, joint_budget, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .featuremetric import featuremetric_ba, intrinsics_blocks
 from .features import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
@@ -359,6 +359,17 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
     return kept
 
 
+def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, device: torch.device) -> None:
+    """Record a joint stage of no iterations (the CPU default after the feature stage,
+    :func:`colporf.config.joint_budget`), with the held-out figures of the cameras it leaves."""
+    d = heldout_distances({"input": ws.rec, "start": start}, ws.heldout)
+    reason = ("the CPU default after the feature stage (measured not to pay on 2 cores; --iters N runs it)"
+              if device.type == "cpu" else "--iters 0")
+    stages["joint_stage"] = {"kept": False, "iterations": 0, "decided_by": f"not run: {reason}",
+                             "heldout": heldout_summary(ws, d)}
+    logger.info("joint optimisation not run: %s", reason)
+
+
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                     image_ids: list[int]) -> FeatureResult | None:
@@ -402,6 +413,15 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
         "refit on all pairs (%d held-out pairs added) %s: rotation change %.4f deg on average", len(ws.heldout),
         "kept" if kept else "not kept (the database's matches fail the sanity bound)", float(np.mean(moved)))
     return refit if kept else None
+
+
+@dataclasses.dataclass
+class JointRun:
+    """What the joint optimisation leaves for the report and the field file."""
+    scene: Scene
+    model: PoRFModel
+    result: TrainResult
+    sim: pycolmap.Sim3d
 
 
 def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResult,
@@ -463,12 +483,13 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     was kept); ``resume`` continues from what a stopped run of the same inputs and settings kept."""
     t0 = time.perf_counter()
     validate(conf)
+    device = pick_device(conf.device)
+    conf = dataclasses.replace(conf, iters=joint_budget(conf, device.type))
     logger.info("config: %s", json.dumps(conf.to_dict()))
     database = find_database(sparse_dir, database)
     check_overlap(out_dir, [sparse_dir, images_dir, database])
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
-    device = pick_device(conf.device)
     settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
     names = [rec.images[i].name for i in rec.reg_image_ids()]
     fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
@@ -501,17 +522,23 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
 
     t = time.perf_counter()
     matches = read_matches(feat.database, image_ids)
-    scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
-                        conf.intrinsics.mode == "all", conf.uses_tracks).to(device)
-    model = PoRFModel(scene, conf).to(device)
     timings["before_training"] = time.perf_counter() - t0
-    result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
-    posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
-    check_finite(posed, "the joint optimisation")
     refittable = (conf.features.refit and bool(ws.heldout) and start is not ws.rec
                   and (stages.get(USER_TRACKS, {}).get("kept", False) or (run.feature / DENSE_DB).is_file()))
-    decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
-                                  tie_keeps=not refittable) else start
+    joint: JointRun | None = None
+    if conf.iters:
+        scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
+                            conf.intrinsics.mode == "all", conf.uses_tracks).to(device)
+        model = PoRFModel(scene, conf).to(device)
+        result = train(model, conf, show_progress=show_progress, checkpoint=run.joint, stop=stop)
+        posed, sim = joint_model(start, scene, result, conf.intrinsics.mode)
+        check_finite(posed, "the joint optimisation")
+        joint = JointRun(scene, model, result, sim)
+        decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
+                                      tie_keeps=not refittable) else start
+    else:
+        decided = start
+        joint_not_run(ws, start, stages, device)
     timings["joint_stage"] = time.perf_counter() - t
     chosen, refit = decided, None
     if refittable and decided is start:  # the joint stage is fitted to 90 % of the pairs: not refitted
@@ -528,16 +555,18 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
     # the cameras decided before any refit (the refit has seen the held-out pairs), as the joint gate scored them
-    joint = stages["joint_stage"]["heldout"]
-    a, b = joint["sampson_px"]["input"], joint["sampson_px"]["joint" if decided is posed else "start"]
+    judged = stages["joint_stage"]["heldout"]
+    a, b = judged["sampson_px"]["input"], judged["sampson_px"]["joint" if decided is not start else "start"]
     held = {"input": a, "output": b, "change_percent": None if a is None else 100 * (b / a - 1) if a > 0 else 0.0,
-            "pairs": joint["pairs"], "matches": joint["matches"], "refit_on_all_pairs": refit is not None}
+            "pairs": judged["pairs"], "matches": judged["matches"], "refit_on_all_pairs": refit is not None}
     regrouped = [g.describe() for g in feat.groups if len(g.camera_ids) > 1] if start is not ws.rec else []
     timings["total"] = time.perf_counter() - t0
-    report = make_report(conf, scene, rec, to_user_names(start, ws.names), final, result, sim, feat, stages,
+    report = make_report(conf, image_ids, len(matches.pairs), rec, to_user_names(start, ws.names), final,
+                         joint and joint.result, joint and joint.sim, joint and joint.scene.norm, feat, stages,
                          timings, device, held, regrouped)
     report["resumed"] = resumed
     (out / "report.json").write_text(json.dumps(report, indent=1))
-    save_field(out / FIELD_FILE, model, scene, sim, stages["joint_stage"]["kept"])
+    if joint is not None:
+        save_field(out / FIELD_FILE, joint.model, joint.scene, joint.sim, stages["joint_stage"]["kept"])
     plot_report(report, out / "report.png")
     return final

@@ -15,7 +15,7 @@ from .config import RefineConfig
 from .features import FeatureResult
 from .geometry import rotation_angle_deg
 from .rigs import describe_rigs
-from .scene import Scene
+from .scene import Normalisation
 from .trainer import TrainResult
 
 
@@ -88,14 +88,17 @@ def summary_line(summary: dict) -> str:
             f" {summary['max_rotation_change_deg']:.3f} deg{regroup}")
 
 
-def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, start: pycolmap.Reconstruction,
-                final: pycolmap.Reconstruction, result: TrainResult, sim: pycolmap.Sim3d, feat: FeatureResult,
-                stages: dict, timings: dict, device: torch.device, heldout: dict, regrouped: list[dict]) -> dict:
+def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolmap.Reconstruction,
+                start: pycolmap.Reconstruction, final: pycolmap.Reconstruction, result: TrainResult | None,
+                sim: pycolmap.Sim3d | None, norm: Normalisation | None, feat: FeatureResult, stages: dict,
+                timings: dict, device: torch.device, heldout: dict, regrouped: list[dict]) -> dict:
     """Everything a person needs to check a run: what each stage changed and whether it was kept
     (with its evidence), cameras and their groups, losses, settings, timings, warnings; ``summary``
     says it in a few numbers (``heldout``: mean Sampson px of the held-out pairs, input and output;
-    ``regrouped``: the physical cameras the output shares)."""
-    ids = scene.image_ids
+    ``regrouped``: the physical cameras the output shares). ``result``, ``sim`` and ``norm`` are
+    the joint optimisation's (its losses, the Sim(3) back to the start's frame, the scene's
+    normalisation), ``None`` where it did not run; ``num_pairs``: the verified pairs of the
+    database the stages used."""
     (R_in, C_in), (R_st, _), (R_new, C_new) = _poses(rec, ids), _poses(start, ids), _poses(final, ids)
     rot, rot_feat = rotation_angle_deg(R_in, R_new), rotation_angle_deg(R_in, R_st)
     cen = np.linalg.norm(C_new - C_in, axis=1)
@@ -113,17 +116,19 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
     warnings = large_changes(rec, final, ids, rot, regrouped)
     for w in warnings:
         logger.warning("large change: %s", w)
-    last = result.history[-1] if result.history else {}
+    history = result.history if result is not None else []
+    last = history[-1] if history else {}
+    train_s = result.seconds if result is not None else 0.0
     report = {
         "colporf_version": __version__,
         "versions": {"python": sys.version.split()[0], "torch": torch.__version__, "pycolmap": pycolmap.__version__,
                      "numpy": np.__version__, "platform": platform.platform()},
         "device": str(device),
         "settings": conf.to_dict(),
-        "timings_s": {**timings, "train": result.seconds,
-                      "per_iteration_ms": 1000 * result.seconds / max(conf.iters, 1)},
+        "timings_s": {**timings, "train": train_s,
+                      "per_iteration_ms": 1000 * train_s / conf.iters if conf.iters else None},
         "summary": {"num_images": len(per_image), "num_cameras": len(cameras), "num_camera_groups": len(feat.groups),
-                    "num_pairs": int(len(scene.pair_i)),
+                    "num_pairs": num_pairs,
                     "mean_rotation_change_deg": float(rot.mean()),
                     "mean_rotation_change_by_features_deg": float(rot_feat.mean()),
                     "max_rotation_change_deg": float(rot.max()),
@@ -137,12 +142,13 @@ def make_report(conf: RefineConfig, scene: Scene, rec: pycolmap.Reconstruction, 
         "warnings": warnings,
         "final_losses": {k: last.get(k) for k in ("colour", "eikonal", "epipolar", "surface", "inlier_rate", "prior",
                                                   "total")},
-        "alignment_to_input": {"scale": float(sim.scale), "rotation_xyzw": sim.rotation.quat.tolist(),
-                               "translation": np.asarray(sim.translation).tolist()},
-        "normalisation": {"centre": scene.norm.centre.tolist(), "scale": scene.norm.scale},
+        "alignment_to_input": None if sim is None else {
+            "scale": float(sim.scale), "rotation_xyzw": sim.rotation.quat.tolist(),
+            "translation": np.asarray(sim.translation).tolist()},
+        "normalisation": None if norm is None else {"centre": norm.centre.tolist(), "scale": norm.scale},
         "cameras": cameras,
         "per_image": per_image,
-        "loss_history": result.history,
+        "loss_history": history,
     }
     report["summary"]["line"] = summary_line(report["summary"])
     return report
@@ -158,14 +164,20 @@ def plot_report(report: dict, path) -> None:
     fig = Figure(figsize=(12, 3.6), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots(1, 3)
-    ax[0].plot(it, [h["colour"] for h in hist], label="colour L1")
-    ax[0].plot(it, [h["eikonal"] for h in hist], label="eikonal")
-    ax[0].set(xlabel="iteration", title="rendering losses", yscale="log")
-    ax[0].legend()
-    ax[1].plot(it, [h["epipolar"] for h in hist], label="epipolar (px)")
-    ax[1].plot(it, [h["mean_rotation_update_deg"] for h in hist], label="mean rotation update (deg)")
-    ax[1].set(xlabel="iteration", title="epipolar term and pose updates")
-    ax[1].legend()
+    if hist:
+        ax[0].plot(it, [h["colour"] for h in hist], label="colour L1")
+        ax[0].plot(it, [h["eikonal"] for h in hist], label="eikonal")
+        ax[0].set(xlabel="iteration", title="rendering losses", yscale="log")
+        ax[0].legend()
+        ax[1].plot(it, [h["epipolar"] for h in hist], label="epipolar (px)")
+        ax[1].plot(it, [h["mean_rotation_update_deg"] for h in hist], label="mean rotation update (deg)")
+        ax[1].set(xlabel="iteration", title="epipolar term and pose updates")
+        ax[1].legend()
+    else:
+        for a in ax[:2]:
+            a.set_axis_off()
+        ax[0].text(0.5, 0.5, "joint optimisation not run\n(report.json stages.joint_stage says why)",
+                   ha="center", va="center", transform=ax[0].transAxes)
     per = report["per_image"]
     ax[2].bar(range(len(per)), [p["rotation_change_deg"] for p in per])
     ax[2].set(xlabel="image (by name)", ylabel="deg", title="rotation change applied, per image")

@@ -55,31 +55,28 @@ def test_report_is_complete(default_refine: dict):
     assert all(r["rotation_change_deg"] >= 0 and r["centre_change"] >= 0 for r in report["per_image"])
     assert report["summary"]["mean_rotation_change_by_features_deg"] > 0.5  # the BA undid most of the 1 deg
     assert report["cameras"]["1"]["params_after_features"] != report["cameras"]["1"]["params_in"]
-    assert report["final_losses"]["epipolar"] < 1.0  # px: the epipolar term converged
-    assert len(report["loss_history"]) > 10
-    assert report["settings"]["iters"] == 500
+    # on CPU the joint optimisation does not run after the feature stage (config.joint_budget): no field, no losses
+    assert report["settings"]["iters"] == 0 and report["loss_history"] == [] and report["alignment_to_input"] is None
+    assert not (default_refine["out"] / "field.pt").exists()
     assert {"total", "before_training", "feature_stage", "train", "per_iteration_ms"} <= set(report["timings_s"])
     assert (default_refine["out"] / "report.png").stat().st_size > 10_000
     assert {"torch", "pycolmap"} <= set(report["versions"])
-    assert report["alignment_to_input"]["scale"] > 0
     joint = report["stages"]["joint_stage"]
+    assert not joint["kept"] and joint["iterations"] == 0 and joint["decided_by"].startswith("not run: the CPU default")
     held = joint["heldout"]
     assert held["pairs"] > 5 and held["matches"] > 500
-    assert joint["decided_by"] == "heldout"
     px = held["sampson_px"]
-    # a refusal has a reason: worse than its start or the input, or, where the feature stage is refitted on all
-    # pairs (tie_keeps false), not significantly better than its start; a kept one is not worse than the input
-    assert joint["kept"] or not joint["tie_keeps"] or px["joint"] > px["start"] or px["joint"] > px["input"]
-    assert not joint["kept"] or px["joint"] <= px["input"]
     assert px["start"] < px["input"]  # the feature stage undid the perturbation
     summary = report["summary"]
     assert summary["stages_kept"][0] == "feature_stage" and summary["cameras_regrouped"] == []
+    assert "joint_stage" not in summary["stages_kept"]
     out_px = summary["heldout_sampson_px"]
-    assert out_px["input"] == pytest.approx(px["input"]) and out_px["output"] < 0.8 * out_px["input"]
+    assert out_px["input"] == pytest.approx(px["input"]) and out_px["output"] == pytest.approx(px["start"])
+    assert out_px["output"] < 0.8 * out_px["input"]
     assert out_px["change_percent"] == pytest.approx(100 * (out_px["output"] / out_px["input"] - 1))
     assert summary["line"] in default_refine["result"].output  # the run's last words
     refit = report["stages"].get("refit_all_pairs")  # the decided feature stage, fitted again on every pair
-    assert joint["kept"] or (refit["kept"] and refit["pairs_added"] == held["pairs"] and out_px["refit_on_all_pairs"])
+    assert refit["kept"] and refit["pairs_added"] == held["pairs"] and out_px["refit_on_all_pairs"]
 
 
 def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):
@@ -91,6 +88,20 @@ def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_pa
     rout = pycolmap.Reconstruction(str(out))
     assert {i: list(c.params) for i, c in rin.cameras.items()} == {i: list(c.params) for i, c in rout.cameras.items()}
     assert identity(rin) == identity(rout)
+    # --iters runs the joint stage after the feature stage too, and the held-out pairs decide it
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["iters"] == 30 and len(report["loss_history"]) > 1 and (out / "field.pt").is_file()
+    assert report["final_losses"]["epipolar"] < 1.0  # px
+    assert report["alignment_to_input"]["scale"] > 0 and report["timings_s"]["per_iteration_ms"] > 0
+    joint = report["stages"]["joint_stage"]
+    assert joint["decided_by"] == "heldout"
+    px = joint["heldout"]["sampson_px"]
+    # a refusal has a reason: worse than its start or the input, or, where the feature stage is refitted on all
+    # pairs (tie_keeps false), not significantly better than its start; a kept one is not worse than the input
+    assert joint["kept"] or not joint["tie_keeps"] or px["joint"] > px["start"] or px["joint"] > px["input"]
+    assert not joint["kept"] or px["joint"] <= px["input"]
+    refit = report["stages"].get("refit_all_pairs")
+    assert joint["kept"] != bool(refit and refit["kept"])  # a kept joint stage is not refitted; else the refit is
 
 
 def test_text_model_in_text_model_out(perturbed_project: Path, tmp_path: Path):

@@ -1,7 +1,9 @@
 """`colporf mesh`: the refined field's surface against the bundled scene's exact geometry, the
 files it writes, and its errors.
 
-Geometry: the mesh of the default refine (conftest's ``default_refine``: 500 iterations, seed 0)
+Geometry: the mesh of a field trained on the default refine's output (conftest's
+``default_refine``, whose joint stage does not run on CPU; then `colporf refine` of that output with
+``--no-feature-stage --iters 500``, seed 0, the recipe `colporf mesh` gives where a field is missing)
 is put into the ground-truth frame by a Sim(3) (Umeyama) from the refined cameras' centres to
 the gt ones (by name), and compared with points of the exact scene that some gt camera sees
 (2 x 2 rays per gt pixel, cast with examples/make_scene.py's ``trace``): mesh -> gt from
@@ -34,7 +36,8 @@ from conftest import BUNDLED, run_cli, tree_hashes
 SEED = 0
 SCENE_RADIUS = 1.0  # the ground disk's radius (gt units)
 SAMPLES = 200_000
-# Measured in three runs of this budget (default refine, 500 iterations; mesh at resolution 256):
+# Measured in three runs of this budget (the default refine with its 500 iterations, before the CPU
+# default became 0; mesh at resolution 256):
 # mesh->gt 0.057-0.062, gt->mesh 0.073, mean 0.065-0.067 of the radius. The issue's
 # target is 0.01: the default field is still a soft shell around the objects after 500 iterations
 # (NeuS sharpness s ~ 18). The bound is the measured value with a margin, so a regression shows.
@@ -83,11 +86,16 @@ def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng: np.random.
 
 @pytest.fixture(scope="module")
 def meshed(default_refine: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """`colporf mesh` (default resolution) on a copy of the default refine's output."""
+    """`colporf mesh` (default resolution) on a field trained on the default refine's output."""
     assert default_refine["result"].exit_code == 0, default_refine["result"].stderr
-    assert (default_refine["out"] / "field.pt").is_file()
+    refined, project = default_refine["out"], default_refine["project"]
+    no_field = run_cli("mesh", refined, "-q")  # the CPU default trains no field: the error says how to get one
+    assert no_field.exit_code == 1 and "--no-feature-stage --iters 500" in no_field.stderr
     out = tmp_path_factory.mktemp("mesh") / "out"
-    shutil.copytree(default_refine["out"], out)
+    trained = run_cli("refine", refined, project / "images", "-o", out, "--database", project / "database.db",
+                      "--no-feature-stage", "--iters", "500", "--device", "cpu", "-q")
+    assert trained.exit_code == 0, trained.stderr
+    assert (out / "field.pt").is_file()
     before = tree_hashes(out)
     t0 = time.perf_counter()
     result = run_cli("mesh", out, "-q")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import gc
+import json
 import os
 import queue
 import signal
@@ -60,7 +61,8 @@ def assert_valid_output(out: Path, n_images: int = 24) -> None:
     rec = pycolmap.Reconstruction(str(out))
     assert rec.num_reg_images() == n_images and rec.num_points3D() > 0
     check_finite(rec, "the output")
-    assert (out / "report.json").is_file() and (out / "field.pt").is_file()
+    report = json.loads((out / "report.json").read_text())
+    assert (out / "field.pt").is_file() == (report["settings"]["iters"] > 0)  # a field where the joint stage ran
     assert not run_folder(out).exists()
 
 
