@@ -60,7 +60,8 @@ def main(capture: str, signals: str, stages: str, quick: bool) -> None:
         for stage, marker in chosen:
             for name in signals.split(","):
                 signum = signal.Signals[name]
-                run = Watched(model, images, "-o", out, "--database", database, "--set", "checkpoint_every=5", "-v")
+                run = Watched(model, images, "-o", out, "--database", database, "--set", "checkpoint_every=5",
+                              "--iters", "500", "-v")  # a joint stage to stop in (not run by default on CPU)
                 t0 = time.perf_counter()
                 run.wait_for(marker)
                 reached = time.perf_counter() - t0
