@@ -3,8 +3,9 @@
 Stages: check everything (model, database, images) and build the private workspace; feature
 stage (denser SIFT + bundle adjustment, candidates per camera layout, then keypoint adjustment and
 the bundle adjustment again; the same once more on the database's own matches; opt-in, the
-featuremetric BA); joint PoRF optimisation; refit on all pairs; re-triangulation. Every stage is
-decided on the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
+featuremetric BA); joint PoRF optimisation (its budget by device:
+:func:`colporf.config.joint_budget`); refit on all pairs; re-triangulation. Every stage is decided
+on the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
 matches, triangulated with a stage's cameras, are a sanity bound.
 
 OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,
@@ -561,9 +562,9 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
             "pairs": judged["pairs"], "matches": judged["matches"], "refit_on_all_pairs": refit is not None}
     regrouped = [g.describe() for g in feat.groups if len(g.camera_ids) > 1] if start is not ws.rec else []
     timings["total"] = time.perf_counter() - t0
-    report = make_report(conf, image_ids, len(matches.pairs), rec, to_user_names(start, ws.names), final,
-                         joint and joint.result, joint and joint.sim, joint and joint.scene.norm, feat, stages,
-                         timings, device, held, regrouped)
+    result, sim, norm = (joint.result, joint.sim, joint.scene.norm) if joint is not None else (None, None, None)
+    report = make_report(conf, image_ids, len(matches.pairs), rec, to_user_names(start, ws.names), final, result,
+                         sim, norm, feat, stages, timings, device, held, regrouped)
     report["resumed"] = resumed
     (out / "report.json").write_text(json.dumps(report, indent=1))
     if joint is not None:
