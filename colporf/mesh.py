@@ -305,8 +305,7 @@ def write_mesh(out_dir: Path, resolution: int = 256, min_fraction: float = 0.01)
     field_path = out_dir / FIELD_FILE
     if not field_path.is_file():
         raise ColporfError(f"{out_dir} has no {FIELD_FILE}: `colporf refine` writes one where its joint optimisation"
-                           " ran (not by default on CPU); train one on this model with `colporf refine"
-                           f" {out_dir} IMAGES -o NEW --database DB --no-feature-stage --iters 500`")
+                           " ran, which it does not by default on CPU; rerun that refine with --iters 500 (or more)")
     try:
         rec = pycolmap.Reconstruction(str(out_dir))
     except Exception as e:
