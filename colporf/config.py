@@ -171,10 +171,11 @@ class RefineConfig:
 
 CUDA_ITERS = 5000  # the paper's curves (PoRF + epipolar) are flat after 5k of its 50k iterations
 CPU_ITERS = 500  # on CPU, where the joint stage is the only refinement (--no-feature-stage)
-CPU_ITERS_AFTER_FEATURES = 0  # on CPU after the feature stage: not run. Measured (issues 9, 19): at
-# 500-5000 iterations on 2 cores it ends within -0.4 % .. +0 % of its start on DTU scan65 and the
-# held-out gate refused it on every scene of the default refine (bundled, DTU, plain, tank, mouse),
-# while it took 40-50 % of the run's time
+CPU_ITERS_AFTER_FEATURES = 0  # on CPU after the feature stage: not run. Measured (issues 9, 19;
+# benchmarks/curves.py): at 1000-5000 iterations on 2 cores it ends 0-2 % below its start on DTU scan65
+# and the plain scene, the held-out gate refused it in the default refine of every scene measured
+# (bundled, DTU scan65, plain, tank, mouse), and its 500 iterations took ~2 min a run (the bundled
+# scene: 183 s -> 44 s without it, the same output)
 
 
 def joint_budget(conf: RefineConfig, device_type: str) -> int:

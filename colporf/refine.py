@@ -360,12 +360,13 @@ def joint_gate(ws: Workspace, start: pycolmap.Reconstruction, posed: pycolmap.Re
     return kept
 
 
-def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, device: torch.device) -> None:
-    """Record a joint stage of no iterations (the CPU default after the feature stage,
-    :func:`colporf.config.joint_budget`), with the held-out figures of the cameras it leaves."""
+def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, by_default: bool) -> None:
+    """Record a joint stage of no iterations (``by_default``: the CPU default after the feature
+    stage, :func:`colporf.config.joint_budget`; else --iters 0), with the held-out figures of the
+    cameras it leaves."""
     d = heldout_distances({"input": ws.rec, "start": start}, ws.heldout)
     reason = ("the CPU default after the feature stage (measured not to pay on 2 cores; --iters N runs it)"
-              if device.type == "cpu" else "--iters 0")
+              if by_default else "--iters 0")
     stages["joint_stage"] = {"kept": False, "iterations": 0, "decided_by": f"not run: {reason}",
                              "heldout": heldout_summary(ws, d)}
     logger.info("joint optimisation not run: %s", reason)
@@ -485,6 +486,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     t0 = time.perf_counter()
     validate(conf)
     device = pick_device(conf.device)
+    by_default = conf.iters is None
     conf = dataclasses.replace(conf, iters=joint_budget(conf, device.type))
     logger.info("config: %s", json.dumps(conf.to_dict()))
     database = find_database(sparse_dir, database)
@@ -495,15 +497,16 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     names = [rec.images[i].name for i in rec.reg_image_ids()]
     fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
     final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
-        conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed), resume)
+        conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed, by_default), resume)
     logger.info("wrote %s", out_dir)
     return final
 
 
 def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_dir: Path, database: Path,
             device: torch.device, run: RunDir, stop: StopSignals, show_progress: bool, t0: float,
-            resumed: bool) -> pycolmap.Reconstruction:
-    """The stages, in the run folder; the complete output in ``run.staging``."""
+            resumed: bool, budget_by_default: bool) -> pycolmap.Reconstruction:
+    """The stages, in the run folder; the complete output in ``run.staging`` (``budget_by_default``:
+    the joint optimisation's budget is the device's default, not the user's)."""
     torch.manual_seed(conf.seed)
     timings: dict[str, float] = {}
     log = run.staging / "colmap.log"
@@ -539,7 +542,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
                                       tie_keeps=not refittable) else start
     else:
         decided = start
-        joint_not_run(ws, start, stages, device)
+        joint_not_run(ws, start, stages, by_default=budget_by_default)
     timings["joint_stage"] = time.perf_counter() - t
     chosen, refit = decided, None
     if refittable and decided is start:  # the joint stage is fitted to 90 % of the pairs: not refitted
