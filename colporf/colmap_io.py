@@ -249,26 +249,37 @@ class Matches:
     keypoints: dict[int, np.ndarray]  # image id -> [K x 2] COLMAP image coordinates (float64)
 
 
-def read_matches(database: Path, image_ids: list[int], min_inliers: int = MIN_INLIERS) -> Matches:
-    """Verified inlier matches between ``image_ids`` from a workspace database (the model's ids)."""
+def read_verified_pairs(database: Path, image_ids: list[int],
+                        min_inliers: int = MIN_INLIERS) -> tuple[list[tuple[int, int]], list[np.ndarray]]:
+    """The verified pairs between ``image_ids`` in a workspace database and their inlier keypoint indices."""
     wanted = set(image_ids)
     db = pycolmap.Database.open(str(database))
     try:
         pair_ids, geoms = db.read_two_view_geometries()
-        pairs, index = [], []
-        for pair_id, geom in zip(pair_ids, geoms):
-            id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-            inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
-            if id1 in wanted and id2 in wanted and geom.config in VERIFIED and len(inl) >= min_inliers:
-                pairs.append((id1, id2))
-                index.append(inl.astype(np.int64))
-        used = {i for p in pairs for i in p}
-        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in used}
     finally:
         db.close()
+    pairs, index = [], []
+    for pair_id, geom in zip(pair_ids, geoms):
+        id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
+        if id1 in wanted and id2 in wanted and geom.config in VERIFIED and len(inl) >= min_inliers:
+            pairs.append((id1, id2))
+            index.append(inl.astype(np.int64))
     if not pairs:
         raise ColporfError(f"the database {database.name} has no verified image pairs left between the"
                            " registered images")
+    return pairs, index
+
+
+def read_matches(database: Path, image_ids: list[int], min_inliers: int = MIN_INLIERS) -> Matches:
+    """Verified inlier matches between ``image_ids`` from a workspace database (the model's ids)."""
+    pairs, index = read_verified_pairs(database, image_ids, min_inliers)
+    used = {i for p in pairs for i in p}
+    db = pycolmap.Database.open(str(database))
+    try:
+        keypoints = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in used}
+    finally:
+        db.close()
     logger.info("read %d verified pairs from %s", len(pairs), database.name)
     return Matches(pairs, index, keypoints)
 

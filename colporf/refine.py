@@ -28,7 +28,8 @@ import torch
 
 from . import ColporfError, logger
 from .cameras import image_observations, invertible_fraction, set_freedom
-from .colmap_io import ImageStore, find_database, load_images, model_format, read_matches, read_model
+from .colmap_io import (ImageStore, find_database, load_images, model_format, read_matches, read_model,
+                        read_verified_pairs)
 from .config import RefineConfig, joint_budget, validate
 from .evidence import Evidence, evidence, heldout_distances, significantly_lower
 from .featuremetric import featuremetric_ba, intrinsics_blocks
@@ -525,12 +526,13 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     timings["feature_stage"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    matches = read_matches(feat.database, image_ids)
     timings["before_training"] = time.perf_counter() - t0
     refittable = (conf.features.refit and bool(ws.heldout) and start is not ws.rec
                   and (stages.get(USER_TRACKS, {}).get("kept", False) or (run.feature / DENSE_DB).is_file()))
     joint: JointRun | None = None
     if conf.iters:
+        matches = read_matches(feat.database, image_ids)
+        num_pairs = len(matches.pairs)
         scene = build_scene(start, image_ids, [ws.names[i] for i in image_ids], images, matches, feat.groups,
                             conf.intrinsics.mode == "all", conf.uses_tracks).to(device)
         model = PoRFModel(scene, conf).to(device)
@@ -541,6 +543,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
         decided = posed if joint_gate(ws, start, posed, evidence(posed, ws, log), ev_start, ev_in, stages,
                                       tie_keeps=not refittable) else start
     else:
+        num_pairs = len(read_verified_pairs(feat.database, image_ids)[0])
         decided = start
         joint_not_run(ws, start, stages, by_default=budget_by_default)
     timings["joint_stage"] = time.perf_counter() - t
@@ -566,7 +569,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     regrouped = [g.describe() for g in feat.groups if len(g.camera_ids) > 1] if start is not ws.rec else []
     timings["total"] = time.perf_counter() - t0
     result, sim, norm = (joint.result, joint.sim, joint.scene.norm) if joint is not None else (None, None, None)
-    report = make_report(conf, image_ids, len(matches.pairs), rec, to_user_names(start, ws.names), final, result,
+    report = make_report(conf, image_ids, num_pairs, rec, to_user_names(start, ws.names), final, result,
                          sim, norm, feat, stages, timings, device, held, regrouped)
     report["resumed"] = resumed
     (out / "report.json").write_text(json.dumps(report, indent=1))

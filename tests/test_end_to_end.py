@@ -8,6 +8,7 @@ from pathlib import Path
 import pycolmap
 import pytest
 
+from colporf.colmap_io import read_verified_pairs
 from conftest import BUNDLED, camera_layout, run_cli, tree_hashes
 
 
@@ -65,6 +66,8 @@ def test_report_is_complete(default_refine: dict):
     assert not joint["kept"] and joint["iterations"] == 0 and joint["decided_by"].startswith("not run: the CPU default")
     held = joint["heldout"]
     assert held["pairs"] > 5 and held["matches"] > 500
+    verified = read_verified_pairs(default_refine["project"] / "database.db", sorted(rin.images))[0]
+    assert report["summary"]["num_pairs"] + held["pairs"] == len(verified)  # the pairs trained on + held out
     px = held["sampson_px"]
     assert px["start"] < px["input"]  # the feature stage undid the perturbation
     summary = report["summary"]
