@@ -1,10 +1,11 @@
 """`colporf mesh`: the refined field's surface against the bundled scene's exact geometry, the
 files it writes, and its errors.
 
-Geometry: the mesh of the default refine with ``--iters 500`` (seed 0; by default the joint stage,
-which trains the field, does not run on CPU: conftest's ``default_refine`` has no field, and `colporf
-mesh` of it says to rerun with --iters) is put into the ground-truth frame by a Sim(3) (Umeyama) from the refined cameras' centres to
-the gt ones (by name), and compared with points of the exact scene that some gt camera sees
+Geometry: the mesh of a 500-iteration joint stage run on the default refine's output
+(``--no-feature-stage``, seed 0; by default the joint stage, which trains the field, does not run
+on CPU: conftest's ``default_refine`` has no field, and `colporf mesh` of it says to rerun with
+--iters) is put into the ground-truth frame by a Sim(3) (Umeyama) from the refined cameras' centres
+to the gt ones (by name), and compared with points of the exact scene that some gt camera sees
 (2 x 2 rays per gt pixel, cast with examples/make_scene.py's ``trace``): mesh -> gt from
 area-uniform mesh samples in the objects' region (|xy| <= 1, z >= -0.05), gt -> mesh from
 area-uniform seen points, exactly to the triangles. Distances are fractions of the scene radius,
@@ -37,8 +38,9 @@ SCENE_RADIUS = 1.0  # the ground disk's radius (gt units)
 SAMPLES = 200_000
 # Measured in three runs of this budget (the default refine with 500 iterations, the default before
 # 2026-12-19; mesh at resolution 256) with the code of 2026-12-15: mesh->gt 0.057-0.062, gt->mesh 0.073,
-# mean 0.065-0.067 of the radius; with the code of 2026-12-19, one run: 0.071, 0.086, mean 0.078. The issue's
-# target is 0.01: the default field is still a soft shell around the objects after 500 iterations
+# mean 0.065-0.067 of the radius; with the code of 2026-12-19, one run: 0.071, 0.086, mean 0.078; the
+# joint stage alone on the default refine's output (this fixture), one run: 0.067, 0.094, mean 0.081. The
+# issue's target is 0.01: the default field is still a soft shell around the objects after 500 iterations
 # (NeuS sharpness s ~ 18). The bound is the measured value with a margin, so a regression shows.
 CHAMFER_BOUND = 0.09
 
@@ -85,13 +87,15 @@ def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng: np.random.
 
 @pytest.fixture(scope="module")
 def meshed(default_refine: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """`colporf mesh` (default resolution) on the default refine with --iters 500."""
+    """`colporf mesh` (default resolution) on 500 joint iterations from the default refine's output."""
     assert default_refine["result"].exit_code == 0, default_refine["result"].stderr
     no_field = run_cli("mesh", default_refine["out"], "-q")  # the CPU default trains no field: the error says so
     assert no_field.exit_code == 1 and "rerun that refine with --iters 500" in no_field.stderr
     project, out = default_refine["project"], tmp_path_factory.mktemp("mesh") / "out"
-    trained = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "500",
-                      "--device", "cpu", "-q")
+    # the joint stage alone (the CPU default with --no-feature-stage: 500 iterations) from the refined
+    # cameras, so the feature stage does not run a second time
+    trained = run_cli("refine", default_refine["out"], project / "images", "--database", project / "database.db",
+                      "-o", out, "--no-feature-stage", "--device", "cpu", "-q")
     assert trained.exit_code == 0, trained.stderr
     assert (out / "field.pt").is_file()
     before = tree_hashes(out)
