@@ -60,7 +60,7 @@ def finest(conf: RefineConfig) -> str:
 def time_preset(name: str, conf: RefineConfig, scene, device: torch.device, iters: int, warmup: int) -> dict:
     """ms per iteration of one configuration's training step on ``scene``."""
     model = PoRFModel(scene, conf).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4, foreach=True)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)  # as colporf.trainer.train
     gen = torch.Generator(device=device).manual_seed(0)
     model.field.set_progress(1.0)
     if device.type == "cuda":

@@ -156,6 +156,13 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
     return out
 
 
+# ceres stops once a step lowers the cost by less than this fraction (COLMAP's global BA: 0, on to the
+# gradient tolerance). The steps it leaves out barely move the result: the default refine of DTU scan65
+# 0.1283 against 0.1279 deg in 0.74x the time, of the bundled scene 0.00936 against 0.00940 deg, tank's
+# held-out Sampson 0.8000 against 0.8002 px in 0.81x the time (2026-12-19)
+BA_FUNCTION_TOLERANCE = 1e-6
+
+
 def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int,
            free_sensors: set[int]) -> None:
     """One pycolmap BA (Cauchy loss) on ``rec`` in place: frame poses and points, plus what ``free``
@@ -168,6 +175,7 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
     opts.refine_extra_params = free == "all"
     opts.refine_sensor_from_rig = bool(free_sensors)
     opts.print_summary, opts.ceres.solver_options.num_threads = False, threads
+    opts.ceres.solver_options.function_tolerance = BA_FUNCTION_TOLERANCE
     # robust to the outliers tracks keep; scan65, denser tracks, all free: 0.187 deg vs 0.211 squared
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     config = pycolmap.BundleAdjustmentConfig()

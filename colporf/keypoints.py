@@ -52,6 +52,7 @@ GRID_STEP = 2.0  # px between the 3x3 sampling points of the ``orientations`` de
 POOL_SIGMA = 1.0  # px: Gaussian pooling of the orientation maps
 MAX_WARP = 1.5  # bound on the scale ratio between a keypoint's SIFT frame and its reference's
 MAX_AFFINE = 0.3  # bound on each entry of a window's affine correction
+STEP_TOL = 1e-3  # a node whose accepted step moves no parameter more than this (px, affine entry) is done
 
 
 @dataclass
@@ -311,19 +312,21 @@ class Describer:
         """[n x D] unit descriptors (see :meth:`raw`)."""
         return self._normalise(self.raw(theta, nodes))[0]
 
-    def with_jacobian(self, theta: torch.Tensor, h: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
-        """Descriptors [n x D] of all nodes and their Jacobian [n x D x p] in ``theta``: the maps'
-        spatial gradient at every sample point (central differences, ``h`` px) through the window's
-        geometry (d point / d A_ij = warp[:, i] g_j) and the normalisation."""
-        pts = self._points(theta, self.warp)
-        v = self._sample(self.maps, pts)
+    def with_jacobian(self, theta: torch.Tensor, nodes: torch.Tensor | None = None,
+                      h: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
+        """Descriptors [n x D] of ``nodes`` (all when None) and their Jacobian [n x D x p] in
+        ``theta``: the maps' spatial gradient at every sample point (central differences, ``h`` px)
+        through the window's geometry (d point / d A_ij = warp[:, i] g_j) and the normalisation."""
+        maps, warp = (self.maps, self.warp) if nodes is None else (self.maps[nodes], self.warp[nodes])
+        pts = self._points(theta, warp)
+        v = self._sample(maps, pts)
         ex, ey = torch.tensor([h, 0.0]), torch.tensor([0.0, h])
-        gx = (self._sample(self.maps, pts + ex) - self._sample(self.maps, pts - ex)) / (2 * h)
-        gy = (self._sample(self.maps, pts + ey) - self._sample(self.maps, pts - ey)) / (2 * h)
+        gx = (self._sample(maps, pts + ex) - self._sample(maps, pts - ex)) / (2 * h)
+        gy = (self._sample(maps, pts + ey) - self._sample(maps, pts - ey)) / (2 * h)
         cols = [gx, gy]
         if theta.shape[1] > 2:
             for i in range(2):
-                along = gx * self.warp[:, None, None, 0, i] + gy * self.warp[:, None, None, 1, i]  # grad . warp[:, i]
+                along = gx * warp[:, None, None, 0, i] + gy * warp[:, None, None, 1, i]  # grad . warp[:, i]
                 cols += [along * self.grid[None, None, :, j] for j in range(2)]
         Jv = torch.stack(cols, -1).flatten(1, 2)  # [n x D x p], A flattened row-major like theta[:, 2:]
         d, norm = self._normalise(v.flatten(1))
@@ -349,39 +352,44 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     Each movable node minimises rho(|d(x + delta, A) - d_ref|^2) (Cauchy, scale ``conf.cauchy``) over
     its offset delta, |delta| <= ``max_offset``, and (``conf.affine``) an affine correction A of its
     window, the rest of the warp between the views that the SIFT frames miss; batched Levenberg-
-    Marquardt with a per-node damping."""
+    Marquardt with a per-node damping. The nodes are independent problems: each iteration works
+    only on those still moving (damping below 1e5, last accepted step above :data:`STEP_TOL`),
+    which after a few iterations are a minority."""
     c2, h = conf.cauchy ** 2, 0.25
     n, p = len(start), 6 if conf.affine else 2
-    theta0 = torch.cat([start, torch.zeros(n, p - 2)], 1)
-    target = desc(theta0[reference][:, :2], reference)  # the reference's own window, for every node
-    theta = theta0.clone()
+    theta = torch.cat([start, torch.zeros(n, p - 2)], 1)
+    target = desc(theta[reference][:, :2], reference)  # the reference's own window, for every node
     lam = torch.full((n,), 1e-2)
 
-    def cost_at(t: torch.Tensor) -> torch.Tensor:
-        r = desc(t) - target
+    def cost_at(t: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+        r = desc(t, nodes) - (target if nodes is None else target[nodes])
         return _cauchy((r * r).sum(1), c2)
 
     cost = cost_at(theta)
+    active = torch.nonzero(movable)[:, 0]
     for _ in range(conf.iters):
-        d, J = desc.with_jacobian(theta, h)
-        r = d - target
+        if not len(active):
+            break
+        d, J = desc.with_jacobian(theta[active], active, h)
+        r = d - target[active]
         w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
         H = (J.transpose(1, 2) @ J) * w[:, None, None]
         g = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]
         # isotropic damping: along an edge (one flat direction of H) the step stays small
-        damp = (lam * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
-        trial = theta - torch.linalg.solve(H + damp, g[..., None])[..., 0]
-        delta = trial[:, :2] - start
+        la = lam[active]
+        damp = (la * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
+        trial = theta[active] - torch.linalg.solve(H + damp, g[..., None])[..., 0]
+        delta = trial[:, :2] - start[active]
         shrink = (conf.max_offset / delta.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
-        trial[:, :2] = start + delta * shrink
+        trial[:, :2] = start[active] + delta * shrink
         trial[:, 2:] = trial[:, 2:].clamp(-MAX_AFFINE, MAX_AFFINE)
-        trial_cost = cost_at(trial)
-        better = (trial_cost < cost) & movable
-        theta = torch.where(better[:, None], trial, theta)
-        cost = torch.where(better, trial_cost, cost)
-        lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-6, 1e6)
-        if not movable[lam < 1e5].any():
-            break
+        trial_cost = cost_at(trial, active)
+        better = trial_cost < cost[active]
+        step = (trial - theta[active]).abs().amax(1)
+        theta[active[better]] = trial[better]
+        cost[active[better]] = trial_cost[better]
+        lam[active] = torch.where(better, la * 0.3, la * 10).clamp(1e-6, 1e6)
+        active = active[(lam[active] < 1e5) & ~(better & (step < STEP_TOL))]
     delta = theta[:, :2] - start
     converged = movable & (delta.norm(dim=1) < conf.max_offset - 1e-3) & (cost < c2)
     return torch.where(converged[:, None], delta, torch.zeros_like(delta)), converged

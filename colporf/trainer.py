@@ -72,8 +72,10 @@ def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, chec
     gen.manual_seed(conf.seed)
     lrs = {"field": conf.field.lr, "pose": conf.pose.lr, "intrinsics": conf.intrinsics.lr}
     groups = model.param_groups()
+    # the fused kernel: one pass over the dense grid's 9.5 M parameters (2 CPU cores: 28 ms a step, 154 ms
+    # with foreach; the same updates to 5e-10)
     opt = torch.optim.Adam([{"params": p, "lr": lrs[g], "name": g} for g, p in groups.items()], eps=1e-15,
-                           foreach=True)
+                           fused=True)
     R0 = model.scene.R0.detach().cpu().numpy()
     C0 = model.scene.C0.detach().cpu().numpy()
     history: list[dict[str, float]] = []

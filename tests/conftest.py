@@ -70,9 +70,10 @@ def rig_project(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def rig_refine(rig_project: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """One `colporf refine` of the rig project (a short joint stage: the feature stage does the work)."""
+    """One `colporf refine` of the rig project with the CPU defaults (the feature stage does the work;
+    the pose field's frames: tests/test_rigs.py, benchmarks/rig.py)."""
     before = tree_hashes(rig_project)
     out = tmp_path_factory.mktemp("rig_refined") / "out"
-    result = run_cli("refine", rig_project / "sparse" / "0", rig_project / "images", "-o", out, "--iters", "60",
-                     "--device", "cpu", "-q")
+    result = run_cli("refine", rig_project / "sparse" / "0", rig_project / "images", "-o", out, "--device", "cpu",
+                     "-q")
     return {"result": result, "out": out, "project": rig_project, "hashes_before": before}

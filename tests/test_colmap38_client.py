@@ -31,7 +31,7 @@ def test_project_made_by_colmap38_refines(tmp_path: Path):
     sparse = make_project(images, tmp_path / "project")
     assert not (sparse / "frames.bin").exists()  # really the old layout
     out = tmp_path / "refined"
-    result = run_cli("refine", sparse, images, "-o", out, "--iters", "30", "-q")
+    result = run_cli("refine", sparse, images, "-o", out, "-q")  # the CPU default
     assert result.exit_code == 0, result.stderr
     rin, rout = pycolmap.Reconstruction(str(sparse)), pycolmap.Reconstruction(str(out))
     assert {i: im.name for i, im in rin.images.items()} == {i: im.name for i, im in rout.images.items()}

@@ -164,3 +164,51 @@ def test_benchmark_quick_mode_and_ka_and_fba_help_the_bundled_scene(tmp_path: Pa
     fba = rows["KA ncc + FBA"]
     assert fba["rotation_deg"] < rows["KA ncc"]["rotation_deg"]
     assert fba["fba"]["observations"] > 0.5 * rows["KA ncc"]["ka"]["keypoints_in_tracks"]
+
+
+def test_converged_nodes_leave_the_solve_early(monkeypatch: pytest.MonkeyPatch):
+    """Windows of one smooth texture, every second one shifted by a known sub-pixel amount: the
+    shifts come back, the same as when every node runs all iterations (no early stop), on well
+    under half the node-iterations."""
+    import cv2
+    import torch
+
+    from colporf import keypoints
+    conf = KeypointConfig(affine=False)
+    side, n = 2 * keypoints.crop_radius(conf) + 1, 400
+    rng = np.random.default_rng(0)
+    shifts = rng.uniform(-1.5, 1.5, (n // 2, 2))
+    windows = np.empty((n, side, side), np.uint8)
+    for k, (dx, dy) in enumerate(shifts):
+        texture = cv2.GaussianBlur(rng.uniform(0, 255, (side, side)), (0, 0), 1.5)
+        texture = 128 + 3 * (texture - texture.mean())
+        windows[2 * k] = np.clip(texture, 0, 255).round()
+        moved = cv2.warpAffine(texture, np.float64([[1, 0, dx], [0, 1, dy]]), (side, side), flags=cv2.INTER_CUBIC,
+                               borderMode=cv2.BORDER_REFLECT)
+        windows[2 * k + 1] = np.clip(moved, 0, 255).round()
+    start = torch.full((n, 2), (side - 1) / 2)
+    ref = torch.arange(n) // 2 * 2
+    movable = ref != torch.arange(n)
+
+    def solve_counted() -> tuple[torch.Tensor, int]:
+        desc, rows = keypoints.Describer(windows, conf), []
+        inner = desc.with_jacobian
+
+        def counted(theta: torch.Tensor, nodes: torch.Tensor | None = None, h: float = 0.25):
+            rows.append(len(theta))
+            return inner(theta, nodes, h)
+
+        monkeypatch.setattr(desc, "with_jacobian", counted)
+        delta, ok = keypoints.solve(desc, start, ref, movable, conf)
+        assert ok[movable].float().mean() > 0.95
+        return delta, sum(rows)
+
+    early, work = solve_counted()
+    monkeypatch.setattr(keypoints, "STEP_TOL", 0.0)
+    full, work_full = solve_counted()
+    error = (early[1::2].double() - torch.from_numpy(shifts)).norm(dim=1)
+    print(f"shift error median {error.median():.4f} px; node-iterations {work} of {work_full};"
+          f" max difference {(early - full).norm(dim=1).max():.5f} px")
+    assert error.median() < 0.05
+    assert (early - full).norm(dim=1).max() < 0.01
+    assert work < 0.5 * work_full

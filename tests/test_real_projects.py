@@ -24,14 +24,13 @@ from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
 from variants import DISTORTION, TRUE, distorted, layouts, overfitted, radial, upscaled
 
-ITERS = "60"  # the feature stage does most of the work; a short joint stage keeps the suite quick
 
 
 def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict, dict]:
+    """`colporf refine` with the CPU defaults (the feature stage; no joint stage after it), as a user runs it."""
     before = tree_hashes(project)
     out = tmp_path / "out"
-    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", ITERS,
-                     "--device", "cpu", "-q")
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--device", "cpu", "-q")
     assert result.exit_code == 0, result.output + result.stderr
     assert tree_hashes(project) == before  # inputs untouched
     rec_in, rec_out = pycolmap.Reconstruction(str(project / "sparse" / "0")), pycolmap.Reconstruction(str(out))
