@@ -45,7 +45,7 @@ def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict
     report = json.loads((out / "report.json").read_text())
     print(f"rotation error {errors['in']:.3f} -> {errors['out']:.3f} deg; stages "
           + ", ".join(f"{k}: {v['evidence']['mean_reprojection_error_px']:.3f} px / {v['evidence']['observations']}"
-                      f"{'' if v['kept'] else ' (not kept)'}" for k, v in report["stages"].items()))
+                      f"{'' if v['kept'] else ' (not kept)'}" for k, v in report["stages"].items() if "evidence" in v))
     return rec_out, report, errors
 
 
