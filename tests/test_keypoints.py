@@ -9,10 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
+import torch
 
+from colporf import keypoints
 from colporf.colmap_io import ImageStore, Matches, load_images, read_matches
 from colporf.config import KeypointConfig
 from colporf.keypoints import adjust_keypoints, build_tracks, read_shapes
@@ -167,13 +170,9 @@ def test_benchmark_quick_mode_and_ka_and_fba_help_the_bundled_scene(tmp_path: Pa
 
 
 def test_converged_nodes_leave_the_solve_early(monkeypatch: pytest.MonkeyPatch):
-    """Windows of one smooth texture, every second one shifted by a known sub-pixel amount: the
-    shifts come back, the same as when every node runs all iterations (no early stop), on well
+    """Pairs of windows of a smooth random texture, the second shifted by a known sub-pixel amount:
+    the shifts come back, the same as when every node runs all iterations (no early stop), on well
     under half the node-iterations."""
-    import cv2
-    import torch
-
-    from colporf import keypoints
     conf = KeypointConfig(affine=False)
     side, n = 2 * keypoints.crop_radius(conf) + 1, 400
     rng = np.random.default_rng(0)

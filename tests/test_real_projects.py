@@ -25,7 +25,6 @@ from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
 from variants import DISTORTION, TRUE, distorted, layouts, overfitted, radial, upscaled
 
 
-
 def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict, dict]:
     """`colporf refine` with the CPU defaults (the feature stage; no joint stage after it), as a user runs it."""
     before = tree_hashes(project)
