@@ -28,6 +28,7 @@ already holds (<= 1600 px); no dense feature map of a whole image is kept.
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 import time
@@ -312,21 +313,25 @@ class Describer:
         """[n x D] unit descriptors (see :meth:`raw`)."""
         return self._normalise(self.raw(theta, nodes))[0]
 
-    def with_jacobian(self, theta: torch.Tensor, nodes: torch.Tensor | None = None,
-                      h: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
-        """Descriptors [n x D] of ``nodes`` (all when None) and their Jacobian [n x D x p] in
-        ``theta``: the maps' spatial gradient at every sample point (central differences, ``h`` px)
-        through the window's geometry (d point / d A_ij = warp[:, i] g_j) and the normalisation."""
-        maps, warp = (self.maps, self.warp) if nodes is None else (self.maps[nodes], self.warp[nodes])
-        pts = self._points(theta, warp)
-        v = self._sample(maps, pts)
+    def subset(self, nodes: torch.Tensor) -> Describer:
+        """The same descriptor of ``nodes`` only (their maps and warps copied once)."""
+        sub = copy.copy(self)
+        sub.maps, sub.warp = self.maps[nodes], self.warp[nodes]
+        return sub
+
+    def with_jacobian(self, theta: torch.Tensor, h: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
+        """Descriptors [n x D] of all nodes and their Jacobian [n x D x p] in ``theta``: the maps'
+        spatial gradient at every sample point (central differences, ``h`` px) through the window's
+        geometry (d point / d A_ij = warp[:, i] g_j) and the normalisation."""
+        pts = self._points(theta, self.warp)
+        v = self._sample(self.maps, pts)
         ex, ey = torch.tensor([h, 0.0]), torch.tensor([0.0, h])
-        gx = (self._sample(maps, pts + ex) - self._sample(maps, pts - ex)) / (2 * h)
-        gy = (self._sample(maps, pts + ey) - self._sample(maps, pts - ey)) / (2 * h)
+        gx = (self._sample(self.maps, pts + ex) - self._sample(self.maps, pts - ex)) / (2 * h)
+        gy = (self._sample(self.maps, pts + ey) - self._sample(self.maps, pts - ey)) / (2 * h)
         cols = [gx, gy]
         if theta.shape[1] > 2:
             for i in range(2):
-                along = gx * warp[:, None, None, 0, i] + gy * warp[:, None, None, 1, i]  # grad . warp[:, i]
+                along = gx * self.warp[:, None, None, 0, i] + gy * self.warp[:, None, None, 1, i]  # grad . warp[:, i]
                 cols += [along * self.grid[None, None, :, j] for j in range(2)]
         Jv = torch.stack(cols, -1).flatten(1, 2)  # [n x D x p], A flattened row-major like theta[:, 2:]
         d, norm = self._normalise(v.flatten(1))
@@ -361,31 +366,32 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     target = desc(theta[reference][:, :2], reference)  # the reference's own window, for every node
     lam = torch.full((n,), 1e-2)
 
-    def cost_at(t: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
-        r = desc(t, nodes) - (target if nodes is None else target[nodes])
+    def cost_at(d: Describer, t: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
+        r = d(t) - tgt
         return _cauchy((r * r).sum(1), c2)
 
-    cost = cost_at(theta)
+    cost = cost_at(desc, theta, target)
     active = torch.nonzero(movable)[:, 0]
     for _ in range(conf.iters):
         if not len(active):
             break
-        d, J = desc.with_jacobian(theta[active], active, h)
-        r = d - target[active]
+        sub, th, tgt, la = desc.subset(active), theta[active], target[active], lam[active]
+        d, J = sub.with_jacobian(th, h)
+        r = d - tgt
         w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
         H = (J.transpose(1, 2) @ J) * w[:, None, None]
         g = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]
         # isotropic damping: along an edge (one flat direction of H) the step stays small
-        la = lam[active]
         damp = (la * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
-        trial = theta[active] - torch.linalg.solve(H + damp, g[..., None])[..., 0]
-        delta = trial[:, :2] - start[active]
+        trial = th - torch.linalg.solve(H + damp, g[..., None])[..., 0]
+        st = start[active]
+        delta = trial[:, :2] - st
         shrink = (conf.max_offset / delta.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
-        trial[:, :2] = start[active] + delta * shrink
+        trial[:, :2] = st + delta * shrink
         trial[:, 2:] = trial[:, 2:].clamp(-MAX_AFFINE, MAX_AFFINE)
-        trial_cost = cost_at(trial, active)
+        trial_cost = cost_at(sub, trial, tgt)
         better = trial_cost < cost[active]
-        step = (trial - theta[active]).abs().amax(1)
+        step = (trial - th).abs().amax(1)
         theta[active[better]] = trial[better]
         cost[active[better]] = trial_cost[better]
         lam[active] = torch.where(better, la * 0.3, la * 10).clamp(1e-6, 1e6)

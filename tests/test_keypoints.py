@@ -189,16 +189,17 @@ def test_converged_nodes_leave_the_solve_early(monkeypatch: pytest.MonkeyPatch):
     ref = torch.arange(n) // 2 * 2
     movable = ref != torch.arange(n)
 
+    inner = keypoints.Describer.with_jacobian
+
     def solve_counted() -> tuple[torch.Tensor, int]:
-        desc, rows = keypoints.Describer(windows, conf), []
-        inner = desc.with_jacobian
+        rows = []
 
-        def counted(theta: torch.Tensor, nodes: torch.Tensor | None = None, h: float = 0.25):
+        def counted(self: keypoints.Describer, theta: torch.Tensor, h: float = 0.25):
             rows.append(len(theta))
-            return inner(theta, nodes, h)
+            return inner(self, theta, h)
 
-        monkeypatch.setattr(desc, "with_jacobian", counted)
-        delta, ok = keypoints.solve(desc, start, ref, movable, conf)
+        monkeypatch.setattr(keypoints.Describer, "with_jacobian", counted)
+        delta, ok = keypoints.solve(keypoints.Describer(windows, conf), start, ref, movable, conf)
         assert ok[movable].float().mean() > 0.95
         return delta, sum(rows)
 
