@@ -5,6 +5,11 @@
     python benchmarks/real.py --captures tank --set render.rays=256
     python benchmarks/real.py --quick                # the bundled scene, 20 iterations, no KA or refit
                                                      # (the suite runs it)
+    python benchmarks/real.py --captures tank --upscale 6.25   # tank at 4000x3000 (12 MP)
+
+``--upscale S`` first derives each capture at S times its size (images bicubic, cameras, the model's
+observations and the database's keypoints and two-view geometries scaled), a stand-in for
+the 12 MP captures no one here has: the time and memory figures at that size, the same matches.
 
 Each capture runs as its own process (`colporf refine`, defaults), timed, with its peak RSS read
 from the kernel (getrusage of the child). The tables come from each run's report.json: its summary
@@ -18,12 +23,17 @@ figures.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
 import click
+import cv2
 import numpy as np
 from timing import timed
+
+import colporf  # noqa: F401  (system zlib before pycolmap)
+import pycolmap
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -36,9 +46,58 @@ CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute
 }
 
 
-def run(name: str, out_root: Path, extra: list[str]) -> dict:
+def upscaled(paths: tuple[Path, Path, Path], factor: float, dest: Path) -> tuple[Path, Path, Path]:
+    """The capture at ``factor`` times its size in ``dest`` (made once): model, images, database.
+    Pixel coordinates (corner origin) scale by the factor, so every match stays where it was."""
+    model, images, database = paths
+    out = dest / "sparse" / "0", dest / "images", dest / "database.db"
+    if (dest / "complete").exists():
+        return out
+    shutil.rmtree(dest, ignore_errors=True)
+    out[0].mkdir(parents=True)
+    out[1].mkdir()
+    rec = pycolmap.Reconstruction(model)
+    for cam in rec.cameras.values():
+        cam.rescale(factor)
+    for img in rec.images.values():
+        for p in img.points2D:
+            p.xy = p.xy * factor
+    rec.write(out[0])
+    for f in sorted(images.iterdir()):
+        im = cv2.imread(str(f), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        size = (round(im.shape[1] * factor), round(im.shape[0] * factor))
+        jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95] if f.suffix.lower() in (".jpg", ".jpeg") else []
+        cv2.imwrite(str(out[1] / f.name), cv2.resize(im, size, interpolation=cv2.INTER_CUBIC), jpeg)
+    shutil.copy(database, out[2])
+    S = np.diag([factor, factor, 1.0])  # x_new = S x_old (homogeneous)
+    Si = np.linalg.inv(S)
+    db = pycolmap.Database.open(out[2])
+    for cam in db.read_all_cameras():
+        cam.rescale(factor)
+        db.update_camera(cam)
+    for img in db.read_all_images():
+        kp = db.read_keypoints(img.image_id).copy()
+        kp[:, :2] *= factor
+        kp[:, 2:] *= factor  # affine shape (or SIFT scale) grows with the image; orientation columns: none here
+        db.update_keypoints(img.image_id, kp.astype(np.float32))
+    pair_ids, geoms = db.read_two_view_geometries()
+    for pair_id, g in zip(pair_ids, geoms):
+        if g.F is not None:
+            g.F = Si.T @ g.F @ Si
+        if g.H is not None:
+            g.H = S @ g.H @ Si
+        db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
+    db.close()
+    (dest / "complete").touch()
+    return out
+
+
+def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0) -> dict:
     model, images, database = (REAL / p for p in CAPTURES[name])
     out = out_root / name
+    if factor != 1.0:
+        model, images, database = upscaled((model, images, database), factor, out_root / f"{name}-x{factor:g}-input")
+        out = out_root / f"{name}-x{factor:g}"
     cmd = [str(Path(sys.executable).with_name("colporf")), "refine", str(model), str(images), "-o", str(out),
            "--database", str(database), "--overwrite", "-q", *extra]
     code, wall, peak, stderr = timed(cmd)
@@ -60,7 +119,9 @@ def run(name: str, out_root: Path, extra: list[str]) -> dict:
 @click.option("--set", "overrides", multiple=True)
 @click.option("--quick", is_flag=True,
               help="The bundled scene, 20 iterations, no keypoint adjustment or refit: the tables' code, in seconds.")
-def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool) -> None:
+@click.option("--upscale", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
+              help="Run each capture derived at this many times its size (tank 6.25: 4000x3000).")
+def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool, upscale: float) -> None:
     if quick:
         captures, overrides = "bundled", (*overrides, "iters=20", "keypoints.adjust=false", "features.refit=false")
     elif not REAL.is_dir():
@@ -69,7 +130,7 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool)
     rows = []
     for name in captures.split(","):
         print(f"== {name}", flush=True)
-        row = run(name, out_root, extra)
+        row = run(name, out_root, extra, upscale)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "stages"}, indent=1), flush=True)
     print("\n| capture | exit | wall | peak RSS | held-out px in -> out | change | rot change mean / max deg |"

@@ -50,6 +50,8 @@ class FeatureConfig:
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
+    sift_pixels: float = 2e8  # ... lowered (not below 1024) until the images' pixels at that size sum to at most
+    # this: extraction time grows with them (96 photos of 12 MP: 1666 px; DTU, tank and mouse stay below it)
     match_budget: float = 1e11  # features per image <= sqrt(budget / verified pairs): 9.2k for 1176 pairs,
     # 4.5k for 5000 (matching time grows with features^2 per pair)
     chunk_images: int = 8  # images per extraction call (progress granularity)
@@ -243,7 +245,8 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "intrinsics.max_focal": (0, 0.5), "intrinsics.max_pp": (0, 0.5), "intrinsics.max_dist": (0, 1),
     "intrinsics.prior": (0, INF), "intrinsics.lr": (0, 1), "intrinsics.start": (0, 0.99),
     "features.max_features": (1, 10**6), "features.peak_threshold": (1e-6, 1), "features.max_image_size": (16, 10**5),
-    "features.match_budget": (1, INF), "features.chunk_images": (1, 10**6), "features.chunk_pairs": (1, 10**6),
+    "features.sift_pixels": (1, INF), "features.match_budget": (1, INF), "features.chunk_images": (1, 10**6),
+    "features.chunk_pairs": (1, 10**6),
     "features.min_images": (1, INF), "features.min_obs_focal": (0, INF), "features.min_obs_distortion": (0, INF),
     "features.max_rounds": (1, 100), "features.threads": (1, 1024),
     "keypoints.patch": (3, 31), "keypoints.max_offset": (0.1, 16), "keypoints.iters": (1, 1000),

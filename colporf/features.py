@@ -77,6 +77,28 @@ def dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
     return db
 
 
+MIN_SIFT_SIZE = 1024  # the pixel budget never takes SIFT below this longest side (a capture of many
+# images then costs more, not coarser keypoints)
+
+
+def sift_image_size(sizes: list[tuple[int, int]], conf: FeatureConfig) -> int:
+    """The longest side SIFT runs at: ``conf.max_image_size``, lowered (not below ``MIN_SIFT_SIZE``)
+    until the images' pixels at that size, ``sizes`` (w, h) downscaled as COLMAP does, sum to at most
+    ``conf.sift_pixels``: extraction time and memory grow with them (16 photos of 12 MP on 2 cores: 90 s
+    and 1.4 GiB at 1666 px, 111 s and 2.6 GiB at 2400 px; 30 s at 1024 px), so many large photos do not
+    make the stage unbounded."""
+    def pixels(side: int) -> float:
+        return sum(w * h * min(1.0, side / max(w, h)) ** 2 for w, h in sizes)
+
+    lo, hi = min(MIN_SIFT_SIZE, conf.max_image_size), conf.max_image_size
+    if pixels(hi) <= conf.sift_pixels:
+        return hi
+    while hi - lo > 1:  # the largest side within the budget
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if pixels(mid) <= conf.sift_pixels else (lo, mid)
+    return lo
+
+
 def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
     """``dense``: a database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
@@ -94,13 +116,14 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
                     len(ws.names), len(todo_pairs), len(pairs))
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
-    extract.max_image_size = conf.max_image_size
+    cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in registered_ids(ws.rec)]
+    extract.max_image_size = size = sift_image_size([(c.width, c.height) for c in cams], conf)
     # matching costs about features^2 per pair: cap the features so the whole stage stays bounded
     # (mouse, 1216 pairs of 1920x1440 photos at ~5.4k features: 0.17 s per pair on 2 cores)
     n_features = int(min(conf.max_features, np.sqrt(conf.match_budget / max(len(pairs), 1))))
     extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
     logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
-                conf.max_image_size, len(pairs))
+                size, len(pairs))
     names = [ws.rec.images[i].name for i in todo_images]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",

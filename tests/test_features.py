@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from colporf import ColporfError, features
 from colporf.cameras import physical_groups, set_freedom
 from colporf.colmap_io import read_matches
 from colporf.config import FeatureConfig
-from colporf.features import bundle_adjust, dense_database, densify
+from colporf.features import MIN_SIFT_SIZE, bundle_adjust, dense_database, densify, sift_image_size
 from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED, tree_hashes
@@ -43,6 +44,34 @@ def test_densify_keeps_images_and_cameras_and_adds_matches(tmp_path: Path):
     print(f"verified inlier matches: {n_src} -> {n_dst}")
     assert n_dst > n_src
     assert tree_hashes(BUNDLED) == before
+
+
+def test_sift_runs_at_the_largest_size_within_the_pixel_budget():
+    conf = FeatureConfig()
+    assert sift_image_size([(1600, 1200)] * 49, conf) == conf.max_image_size  # DTU: within the budget
+    photos = [(4000, 3000)] * 48 + [(3000, 4000)] * 48  # 96 photos of 12 MP, both orientations
+    side = sift_image_size(photos, conf)
+    assert side == math.floor(math.sqrt(conf.sift_pixels / (96 * 0.75)))  # 12 MP * (side / 4000)^2 each
+    assert sift_image_size([(4000, 3000)] * 100000, conf) == MIN_SIFT_SIZE  # the floor, not coarser
+
+
+def test_the_pixel_budget_reaches_the_extraction(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
+    monkeypatch.setattr(features, "MIN_SIFT_SIZE", 16)
+    n_kp = []
+    for pixels in (1e9, len(ws.names) * 160 * 120):  # full size (320 x 240), then half
+        dense = densify(ws, FeatureConfig(sift_pixels=pixels), tmp_path / f"dense{pixels:g}.db", tmp_path / "log",
+                        show_progress=False)
+        db = pycolmap.Database.open(str(dense))
+        try:
+            kp = np.concatenate([db.read_keypoints(i)[:, :2] for i in ws.names])
+        finally:
+            db.close()
+        n_kp.append(len(kp))
+        assert kp.max(0)[0] < 320 and kp.max(0)[1] < 240  # full-resolution coordinates either way
+    print(f"keypoints at 320 px {n_kp[0]}, at 160 px {n_kp[1]}")
+    assert n_kp[1] < 0.6 * n_kp[0]
 
 
 def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_path: Path):

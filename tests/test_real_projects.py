@@ -5,11 +5,13 @@ the stored colour."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -158,6 +160,55 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     rows = json.loads((tmp_path / "real.json").read_text())
     assert rows[0]["exit"] == 0 and rows[0]["summary"]["heldout_sampson_px"]["output"] is not None
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
+
+
+def test_real_benchmark_derives_a_capture_at_a_larger_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """benchmarks/real.py --upscale's derived capture: images, cameras, the model's observations and
+    the database's keypoints and two-view geometries at twice the size, every match where it was."""
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.syspath_prepend(str(root / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("real_benchmark", root / "benchmarks" / "real.py")
+    real = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(real)
+    before = tree_hashes(BUNDLED)
+    model, images, database = real.upscaled((BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),
+                                            2.0, tmp_path / "x2")
+    assert tree_hashes(BUNDLED) == before
+    src, big = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0")), pycolmap.Reconstruction(str(model))
+    for cam_id, cam in src.cameras.items():
+        c2 = big.cameras[cam_id]
+        assert (c2.width, c2.height) == (2 * cam.width, 2 * cam.height)
+        np.testing.assert_allclose(c2.params[:3], 2 * np.asarray(cam.params[:3]))  # SIMPLE_RADIAL f, cx, cy
+    for image_id, img in src.images.items():
+        cam = src.cameras[img.camera_id]
+        assert cv2.imread(str(images / img.name)).shape[:2] == (2 * cam.height, 2 * cam.width)
+        xy, xy2 = (np.array([p.xy for p in im.points2D]) for im in (img, big.images[image_id]))
+        np.testing.assert_allclose(xy2, 2 * xy)
+        seen = [k for k, p in enumerate(img.points2D) if p.has_point3D()]
+        uv2 = big.cameras[img.camera_id].img_from_cam(big.images[image_id].cam_from_world() *
+                                                      np.array([big.points3D[img.points2D[k].point3D_id].xyz for k in seen]))
+        np.testing.assert_allclose(uv2, 2 * src.cameras[img.camera_id].img_from_cam(
+            img.cam_from_world() * np.array([src.points3D[img.points2D[k].point3D_id].xyz for k in seen])), atol=1e-6)
+    db, db2 = pycolmap.Database.open(str(BUNDLED / "database.db")), pycolmap.Database.open(str(database))
+    try:
+        checked = 0
+        for (pair_id, g), g2 in zip(zip(*db.read_two_view_geometries()), db2.read_two_view_geometries()[1]):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            m = np.asarray(g.inlier_matches)
+            x1, x2 = (np.c_[db.read_keypoints(i)[m[:, k], :2], np.ones(len(m))] for k, i in ((0, a), (1, b)))
+            y1, y2 = (np.c_[db2.read_keypoints(i)[m[:, k], :2], np.ones(len(m))] for k, i in ((0, a), (1, b)))
+            np.testing.assert_allclose(y1[:, :2], 2 * x1[:, :2], rtol=1e-6)
+            if g.F is not None:  # x2' F' x1' = x2 F x1: the epipolar geometry moved with the pixels
+                np.testing.assert_allclose(np.einsum("ij,jk,ik->i", y2, g2.F, y1),
+                                           np.einsum("ij,jk,ik->i", x2, g.F, x1), atol=1e-6)
+            if g.H is not None:  # H' x1' = 2 H x1 (homogeneous)
+                h, h2 = x1 @ g.H.T, y1 @ g2.H.T
+                np.testing.assert_allclose(h2[:, :2] / h2[:, 2:], 2 * h[:, :2] / h[:, 2:], rtol=1e-6, atol=1e-6)
+            checked += len(m) * ((g.F is not None) + (g.H is not None))
+    finally:
+        db.close()
+        db2.close()
+    assert checked > 1000
 
 
 def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path, caplog: pytest.LogCaptureFixture):
