@@ -72,22 +72,24 @@ def upscaled(paths: tuple[Path, Path, Path], factor: float, dest: Path) -> tuple
     S = np.diag([factor, factor, 1.0])  # x_new = S x_old (homogeneous)
     Si = np.linalg.inv(S)
     db = pycolmap.Database.open(out[2])
-    for cam in db.read_all_cameras():
-        cam.rescale(factor)
-        db.update_camera(cam)
-    for img in db.read_all_images():
-        kp = db.read_keypoints(img.image_id).copy()
-        kp[:, :2] *= factor
-        kp[:, 2:] *= factor  # affine shape (or SIFT scale) grows with the image; orientation columns: none here
-        db.update_keypoints(img.image_id, kp.astype(np.float32))
-    pair_ids, geoms = db.read_two_view_geometries()
-    for pair_id, g in zip(pair_ids, geoms):
-        if g.F is not None:
-            g.F = Si.T @ g.F @ Si
-        if g.H is not None:
-            g.H = S @ g.H @ Si
-        db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
-    db.close()
+    try:
+        for cam in db.read_all_cameras():
+            cam.rescale(factor)
+            db.update_camera(cam)
+        for img in db.read_all_images():
+            kp = db.read_keypoints(img.image_id).copy()
+            # x, y and the affine shape (6 columns) or the scale (4 columns: x, y, scale, orientation)
+            kp[:, :kp.shape[1] if kp.shape[1] != 4 else 3] *= factor
+            db.update_keypoints(img.image_id, kp.astype(np.float32))
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pair_id, g in zip(pair_ids, geoms):
+            if g.F is not None:
+                g.F = Si.T @ g.F @ Si
+            if g.H is not None:
+                g.H = S @ g.H @ Si
+            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
+    finally:
+        db.close()
     (dest / "complete").touch()
     return out
 
