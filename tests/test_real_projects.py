@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -174,6 +175,7 @@ def test_real_benchmark_derives_a_capture_at_a_larger_size(tmp_path: Path, monke
     model, images, database = real.upscaled((BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),
                                             2.0, tmp_path / "x2")
     assert tree_hashes(BUNDLED) == before
+    shutil.copy(BUNDLED / "database.db", tmp_path / "bundled.db")  # pycolmap writes to a database it opens
     src, big = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0")), pycolmap.Reconstruction(str(model))
     for cam_id, cam in src.cameras.items():
         c2 = big.cameras[cam_id]
@@ -189,7 +191,7 @@ def test_real_benchmark_derives_a_capture_at_a_larger_size(tmp_path: Path, monke
                                                       np.array([big.points3D[img.points2D[k].point3D_id].xyz for k in seen]))
         np.testing.assert_allclose(uv2, 2 * src.cameras[img.camera_id].img_from_cam(
             img.cam_from_world() * np.array([src.points3D[img.points2D[k].point3D_id].xyz for k in seen])), atol=1e-6)
-    db, db2 = pycolmap.Database.open(str(BUNDLED / "database.db")), pycolmap.Database.open(str(database))
+    db, db2 = pycolmap.Database.open(str(tmp_path / "bundled.db")), pycolmap.Database.open(str(database))
     try:
         checked = 0
         for (pair_id, g), g2 in zip(zip(*db.read_two_view_geometries()), db2.read_two_view_geometries()[1]):
@@ -209,6 +211,7 @@ def test_real_benchmark_derives_a_capture_at_a_larger_size(tmp_path: Path, monke
         db.close()
         db2.close()
     assert checked > 1000
+    assert tree_hashes(BUNDLED) == before
 
 
 def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path, caplog: pytest.LogCaptureFixture):
