@@ -50,8 +50,8 @@ class FeatureConfig:
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
     peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
-    sift_pixels: float = 2e8  # ... lowered (not below 1024) until the images' pixels at that size sum to at most
-    # this: extraction time grows with them (96 photos of 12 MP: 1666 px; DTU, tank and mouse stay below it)
+    sift_pixels: float = 2e8  # max_image_size is lowered (not below 1024) until the images' pixels at that size
+    # sum to at most this: extraction time grows with them (96 photos of 12 MP: 1666 px; DTU, tank, mouse: below)
     match_budget: float = 1e11  # features per image <= sqrt(budget / verified pairs): 9.2k for 1176 pairs,
     # 4.5k for 5000 (matching time grows with features^2 per pair)
     chunk_images: int = 8  # images per extraction call (progress granularity)
