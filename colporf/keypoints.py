@@ -298,20 +298,19 @@ class Describer:
         g = pts * (2.0 / (self.side - 1)) - 1.0
         return F.grid_sample(maps, g[:, :, None, :], mode="bicubic", align_corners=True)[..., 0]
 
-    def raw(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+    def raw(self, theta: torch.Tensor) -> torch.Tensor:
         """[n x D] samples of the maps for parameters ``theta`` [n x 2] (x) or [n x 6] (x, A) of
-        ``nodes`` (all when None)."""
-        maps, warp = (self.maps, self.warp) if nodes is None else (self.maps[nodes], self.warp[nodes])
-        return self._sample(maps, self._points(theta, warp)).flatten(1)
+        every node (:meth:`subset` for some)."""
+        return self._sample(self.maps, self._points(theta, self.warp)).flatten(1)
 
     def _normalise(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c = v - v.mean(1, keepdim=True) if self.ncc else v
         norm = c.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return c / norm, norm
 
-    def __call__(self, theta: torch.Tensor, nodes: torch.Tensor | None = None) -> torch.Tensor:
+    def __call__(self, theta: torch.Tensor) -> torch.Tensor:
         """[n x D] unit descriptors (see :meth:`raw`)."""
-        return self._normalise(self.raw(theta, nodes))[0]
+        return self._normalise(self.raw(theta))[0]
 
     def subset(self, nodes: torch.Tensor) -> Describer:
         """The same descriptor of ``nodes`` only (their maps and warps copied once)."""
@@ -363,7 +362,7 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     c2, h = conf.cauchy ** 2, 0.25
     n, p = len(start), 6 if conf.affine else 2
     theta = torch.cat([start, torch.zeros(n, p - 2)], 1)
-    target = desc(theta[reference][:, :2], reference)  # the reference's own window, for every node
+    target = desc.subset(reference)(theta[reference][:, :2])  # the reference's own window, for every node
     lam = torch.full((n,), 1e-2)
 
     def cost_at(d: Describer, t: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
