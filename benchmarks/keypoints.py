@@ -80,8 +80,9 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress)
     ev_in = evidence(ws.rec, ws, log)
     t0, stages = time.perf_counter(), {}
+    clock = cref.Clock(time.perf_counter(), 0.0)  # no time budget: every step, whatever it takes
     feat, start, ev_start = cref.feature_stage(ws, conf, ev_in, stages, root / "feature", log, show_progress, images,
-                                               ids)
+                                               ids, clock)
     feature_s = time.perf_counter() - t0
     layout = next(cref.CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
     base = {k: v.mean() if len(v) else None for k, v in heldout_distances({"input": ws.rec, "start": start},
@@ -100,7 +101,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
             (root / "feature" / leftover).unlink(missing_ok=True)
         t = time.perf_counter()
         ka, stats = cref.adjusted_features(ws, conf, feat, start, layout, root / "feature", log, show_progress, images,
-                                           ids)
+                                           ids, clock)
         seconds = time.perf_counter() - t
         st: dict = {}
         kept = cref.keypoint_gate(ws, start, ka.rec, evidence(ka.rec, ws, log), ev_start, ev_in, stats, st)
@@ -128,7 +129,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
             decided, feat_decided = (ka.rec, ka) if kept else (start, feat)
             t = time.perf_counter()
             refit = cref.refit_all_pairs(ws, conf, feat_decided, decided, ev_in, {**stages, **st}, root / "feature",
-                                         log, show_progress, images, ids)
+                                         log, show_progress, images, ids, clock)
             if refit is not None:
                 rows.append({"scene": name, "tracks": tracks,
                              "variant": f"refit (KA {descriptor} {'kept' if kept else 'not kept'})",

@@ -5,14 +5,17 @@ camera layout, on synthetic captures rendered by examples/make_scene.py's ray tr
     python benchmarks/scale.py                                   # the whole table (long)
     python benchmarks/scale.py --sizes 1920x1080 --counts 50 --layouts single
     python benchmarks/scale.py --feature-stage --counts 50,100,200  # feature-stage time vs verified pairs
+    python benchmarks/scale.py --feature-stage --counts 200 --neighbours 25  # a video matched exhaustively
     python benchmarks/scale.py --quick                           # one small capture (seconds)
 
 Captures: N views on two rings around the bundled scene's objects, rendered at 480 px wide and
 upsampled (bicubic) to the target size, written as JPEG; one PINHOLE camera, or one identical
 camera per image (COLMAP's default layout). The database holds exact synthetic matches: surface
-points seen by a view and visible (ray-traced) from its 5 ring neighbours on each side, so the
-verified pairs grow linearly with N, as a video or walk-around capture's do. The model is the
-exact poses perturbed by 1 deg / 1 %.
+points seen by a view and visible (ray-traced) from its ring neighbours (5 on each side by default,
+``--neighbours``), so the verified pairs grow linearly with N, as a walk-around capture's or a
+sequentially matched video's do; many neighbours stand for a video matched exhaustively, each view's
+own points thinned so that an image keeps the same number of keypoints. The model is the exact poses
+perturbed by 1 deg / 1 %.
 
 Rows (each `colporf refine` is its own process; peak RSS of that process from wait4):
 - default: `--no-feature-stage --iters 60` (loading, scene, joint stage, evidence, triangulation,
@@ -47,8 +50,8 @@ from colporf.evaluate import perturb  # noqa: E402
 from timing import timed  # noqa: E402
 
 RENDER_W = 480  # rendering width; images are upsampled from it
-NEIGHBOURS = 5  # ring neighbours on each side that share matches
-POINTS_PER_VIEW = 1500
+NEIGHBOURS = 5  # ring neighbours on each side that share matches (default)
+KEYPOINTS_PER_VIEW = 1500 * (2 * NEIGHBOURS + 1)  # about what a view holds, its own points and its neighbours'
 
 
 def ring_poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -80,15 +83,17 @@ def render_views(poses: list, w: int, h: int) -> list[np.ndarray]:
     return images
 
 
-def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0):
-    """Keypoints per view and matches per neighbour pair, from ray-traced surface points."""
+def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, neighbours: int = NEIGHBOURS, seed: int = 0):
+    """Keypoints per view and matches per pair of views ``neighbours`` or fewer apart on the ring,
+    from ray-traced surface points."""
     rng = np.random.default_rng(seed)
     n = len(poses)
+    per_view = KEYPOINTS_PER_VIEW // (2 * neighbours + 1)
     keypoints: list[list[np.ndarray]] = [[] for _ in range(n)]
     point_ids: list[list[np.ndarray]] = [[] for _ in range(n)]
     next_id = 0
     for i, (R, C) in enumerate(poses):
-        pix = np.c_[rng.uniform(0, w, POINTS_PER_VIEW), rng.uniform(0, h, POINTS_PER_VIEW), np.ones(POINTS_PER_VIEW)]
+        pix = np.c_[rng.uniform(0, w, per_view), rng.uniform(0, h, per_view), np.ones(per_view)]
         d = (pix @ np.linalg.inv(K).T) @ R
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         t, _, idx = ms.trace(np.broadcast_to(C, d.shape), d)
@@ -96,7 +101,7 @@ def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0)
         X = C + t[hit, None] * d[hit]
         ids = np.arange(next_id, next_id + len(X))
         next_id += len(X)
-        for j in range(i - NEIGHBOURS, i + NEIGHBOURS + 1):
+        for j in range(i - neighbours, i + neighbours + 1):
             Rj, Cj = poses[j % n]
             x = (X - Cj) @ Rj.T
             uv = x[:, :2] / x[:, 2:] @ K[:2, :2].T + K[:2, 2]
@@ -111,7 +116,7 @@ def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0)
     pids = [np.concatenate(p) for p in point_ids]
     pairs = {}
     for a in range(n):
-        for step in range(1, NEIGHBOURS + 1):
+        for step in range(1, neighbours + 1):
             b = (a + step) % n
             common, ia, ib = np.intersect1d(pids[a], pids[b], return_indices=True)
             if len(common) >= 30:
@@ -119,7 +124,8 @@ def synthetic_matches(poses: list, K: np.ndarray, w: int, h: int, seed: int = 0)
     return kps, pairs
 
 
-def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders: dict) -> Path:
+def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders: dict,
+                 neighbours: int = NEIGHBOURS) -> Path:
     """A COLMAP project (images/, database.db, sparse/0, gt/) at ``size`` with ``n`` views."""
     w, h = size
     rw, rh = RENDER_W, round(RENDER_W * h / w)
@@ -128,7 +134,7 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
     if key not in renders:
         renders[key] = render_views(poses, rw, rh)
     K = set_camera(w, h)
-    kps, pairs = synthetic_matches(poses, K, w, h)
+    kps, pairs = synthetic_matches(poses, K, w, h, neighbours)
     (root / "images").mkdir(parents=True)
     names = [f"view_{i:04d}.jpg" for i in range(n)]
     for name, img in zip(names, renders[key]):
@@ -167,10 +173,12 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
 @click.option("--counts", default="50,100,200", show_default=True)
 @click.option("--layouts", default="single,per-image", show_default=True)
 @click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
+@click.option("--neighbours", default=NEIGHBOURS, show_default=True, type=click.IntRange(1, None),
+              help="Ring neighbours on each side that a view is matched with.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Keep the captures here.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
 @click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image.")
-def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path | None,
+def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours: int, work: Path | None,
          overrides: tuple[str, ...], quick: bool) -> None:
     if quick:
         sizes, counts, layouts = "640x480", "12", "per-image"
@@ -183,7 +191,8 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path 
             w, h = map(int, size.split("x"))
             for n in map(int, counts.split(",")):
                 for layout in layouts.split(","):
-                    root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders)
+                    root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders,
+                                        min(neighbours, (n - 1) // 2))
                     out = root / "out"
                     args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "60"]
                     args += [a for item in overrides for a in ("--set", item)]
@@ -195,7 +204,9 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, work: Path 
                         rep = json.loads((out / "report.json").read_text())
                         t = rep["timings_s"]
                         row.update(ms_per_iter=t["per_iteration_ms"], feature_stage_s=t.get("feature_stage", 0.0),
-                                   pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"])
+                                   pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"],
+                                   refit_s=t.get("refit_all_pairs", 0.0),
+                                   not_run_for_time=rep["summary"]["not_run_for_time"], line=rep["summary"]["line"])
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     shutil.rmtree(root)

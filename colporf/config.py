@@ -52,8 +52,10 @@ class FeatureConfig:
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
     sift_pixels: float = 2e8  # max_image_size is lowered (not below 1024) until the images' pixels at that size
     # sum to at most this: extraction time grows with them (96 photos of 12 MP: 1666 px; DTU, tank, mouse: below)
-    match_budget: float = 1e11  # features per image <= sqrt(budget / verified pairs): 9.2k for 1176 pairs,
-    # 4.5k for 5000 (matching time grows with features^2 per pair)
+    match_budget: float = 1e11  # features per image <= sqrt(budget / verified pairs): 9.2k for 1176 pairs
+    match_work: float = 1.2e7  # ... and <= match_work / verified pairs, not below 1024: past 1440 pairs (a video
+    # matched exhaustively) matching time grows with pairs x features (per pair on 2 cores: 0.21 s at 10k
+    # features, 0.11 s at 4.7k); 2.7k for 4500 pairs. DTU scan65, tank and mouse (<= 1231 pairs) stay below both
     chunk_images: int = 8  # images per extraction call (progress granularity)
     chunk_pairs: int = 64  # image pairs per matching call (progress granularity)
     min_images: int = 3  # a camera group refines its intrinsics only if seen in this many images
@@ -152,6 +154,9 @@ class RefineConfig:
     warmup: int = 100  # field learning-rate warm-up iterations
     log_every: int = 25  # loss history period
     checkpoint_every: float = 60.0  # seconds between saves of the joint optimisation's state (for --resume)
+    time_budget: float = 1500.0  # seconds from the start: an optional step of the feature stage or the refit
+    # starts only if it is expected to end within them (refine.Clock), so a capture of many pairs ends in
+    # about 30 min on 2 cores; 0: no budget. The joint stage keeps its iterations.
     pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
@@ -239,14 +244,14 @@ def apply_overrides(conf: RefineConfig, items: list[str]) -> RefineConfig:
 INF = math.inf
 BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every element
     "iters": (0, INF), "seed": (0, 2**63 - 1), "holdout": (0, 0.5), "warmup": (0, INF), "log_every": (1, INF),
-    "checkpoint_every": (0, INF),
+    "checkpoint_every": (0, INF), "time_budget": (0, INF),
     "pose.hidden": (1, 4096), "pose.layers": (0, 16), "pose.alpha": (1e-9, 1), "pose.lr": (0, 1),
     "pose.average": (0, 1), "pose.start": (0, 0.99), "pose.precondition_pad": (1e-6, 1e6),
     "intrinsics.max_focal": (0, 0.5), "intrinsics.max_pp": (0, 0.5), "intrinsics.max_dist": (0, 1),
     "intrinsics.prior": (0, INF), "intrinsics.lr": (0, 1), "intrinsics.start": (0, 0.99),
     "features.max_features": (1, 10**6), "features.peak_threshold": (1e-6, 1), "features.max_image_size": (16, 10**5),
-    "features.sift_pixels": (1, INF), "features.match_budget": (1, INF), "features.chunk_images": (1, 10**6),
-    "features.chunk_pairs": (1, 10**6),
+    "features.sift_pixels": (1, INF), "features.match_budget": (1, INF), "features.match_work": (1, INF),
+    "features.chunk_images": (1, 10**6), "features.chunk_pairs": (1, 10**6),
     "features.min_images": (1, INF), "features.min_obs_focal": (0, INF), "features.min_obs_distortion": (0, INF),
     "features.max_rounds": (1, 100), "features.threads": (1, 1024),
     "keypoints.patch": (3, 31), "keypoints.max_offset": (0.1, 16), "keypoints.iters": (1, 1000),

@@ -21,6 +21,7 @@ import sqlite3
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pycolmap
@@ -99,6 +100,18 @@ def sift_image_size(sizes: list[tuple[int, int]], conf: FeatureConfig) -> int:
     return lo
 
 
+MIN_MATCH_FEATURES = 1024  # the matching work budget never takes the features per image below this
+
+
+def match_features(num_pairs: int, conf: FeatureConfig) -> int:
+    """SIFT features per image for matching ``num_pairs`` pairs: the cap, lowered so that the
+    features squared (``match_budget``) and, for many pairs, the features (``match_work``) summed
+    over the pairs stay bounded, since matching time grows with both (mouse, 1216 pairs of
+    1920x1440 photos at ~5.4k features: 0.17 s per pair on 2 cores)."""
+    n = max(num_pairs, 1)
+    return int(min(conf.max_features, np.sqrt(conf.match_budget / n), max(conf.match_work / n, MIN_MATCH_FEATURES)))
+
+
 def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
     """``dense``: a database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
@@ -118,9 +131,7 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     extract.use_gpu, extract.num_threads = False, conf.threads
     cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in registered_ids(ws.rec)]
     extract.max_image_size = size = sift_image_size([(c.width, c.height) for c in cams], conf)
-    # matching costs about features^2 per pair: cap the features so the whole stage stays bounded
-    # (mouse, 1216 pairs of 1920x1440 photos at ~5.4k features: 0.17 s per pair on 2 cores)
-    n_features = int(min(conf.max_features, np.sqrt(conf.match_budget / max(len(pairs), 1))))
+    n_features = match_features(len(pairs), conf)
     extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
     logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
                 size, len(pairs))
@@ -293,7 +304,8 @@ def observations(rec: pycolmap.Reconstruction) -> int:
 
 
 def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: Path, show_progress: bool,
-           layout: str = "physical", start: pycolmap.Reconstruction | None = None) -> FeatureResult:
+           layout: str = "physical", start: pycolmap.Reconstruction | None = None,
+           may_continue: Callable[[float], bool] = lambda seconds: True) -> FeatureResult:
     """The start of the joint optimisation: tracks from ``database`` and bundle adjustment.
 
     Tracks are triangulated with the input poses, then bundle adjustment and re-triangulation
@@ -308,6 +320,8 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     image).
     ``start`` (workspace names, the input's layout) replaces the input poses and cameras as the
     starting point: a second pass on adjusted keypoints continues from the first pass's result.
+    ``may_continue(seconds)`` says whether a round after the first, expected to take as long as the
+    last, may start (the run's time budget).
     """
     rec = ws.rec if start is None else start
     groups = camera_groups(ws, rec, layout)
@@ -349,6 +363,9 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
             break
         tri = retri
         if grown < 1.02 * seen:
+            break
+        if not may_continue(history[-1]["seconds"] - history[-2]["seconds"]):
+            history[-1]["stopped_by"] = "time budget"
             break
     rounds.close()
     check_finite(tri, "the feature stage")  # a NaN never reaches the joint stage or a written model

@@ -37,7 +37,7 @@ from .features import FeatureResult, adjust, camera_groups, densify, with_heldou
 from .geometry import rotation_angle_deg
 from .keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .model import PoRFModel
-from .report import make_report, plot_report
+from .report import NOT_RUN_FOR_TIME, make_report, plot_report
 from .rigs import scale_fixed
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
 from .scene import Scene, build_scene
@@ -74,10 +74,49 @@ USER_TRACKS = "user_tracks"  # the feature stage on the database's own matches: 
 CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
               "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
 
+# What an optional step is expected to take, in units of the first candidate's bundle adjustment rounds
+# (Clock.unit). Measured, per unit: the bundled scene (4.5 s) KA and its BA 2.0, the database's own tracks
+# with KA 3.1, the refit 2.4; tank at 4000x3000 (57 s) 1.5 and 1.2; another camera layout repeats the unit
+STEP_UNITS = {"feature_stage_cameras_apart": 1.0, "feature_stage_own_intrinsics": 1.0, "keypoint_adjustment": 2.0,
+              USER_TRACKS: 3.0, "refit_all_pairs": 3.0}
+
+
+@dataclasses.dataclass
+class Clock:
+    """The run's time budget: ``budget`` seconds from ``t0`` (``RefineConfig.time_budget``; 0: none).
+    An optional step starts only if the time spent plus what it is expected to take (``STEP_UNITS``
+    times ``unit``, the first candidate's bundle adjustment rounds, which every optional step
+    repeats in part) stays within the budget; else the step is recorded as not run. The mandatory
+    steps (checks, denser SIFT and its matching, the first candidate, the held-out decision, the
+    final triangulation) always run, so the output never waits on the budget: it is the best of
+    what ran. A capture of many verified pairs (a video matched exhaustively: 200 frames of 1080p,
+    5000 pairs) spends most of 30 min on 2 cores in those alone."""
+    t0: float
+    budget: float
+    unit: float = 0.0
+
+    def permits(self, seconds: float, what: str = "another bundle adjustment round") -> bool:
+        """Whether ``what``, expected to take ``seconds``, ends within the budget (logged where not)."""
+        spent = time.perf_counter() - self.t0
+        if not self.budget or spent + seconds <= self.budget:
+            return True
+        logger.warning("%s not run: %.0f s spent and about %.0f s more expected, beyond the time budget of %.0f s"
+                       " (--set time_budget=0 runs every step)", what, spent, seconds, self.budget)
+        return False
+
+    def allows(self, step: str, stages: dict) -> bool:
+        """Whether the optional ``step`` (a key of ``STEP_UNITS``) may start; recorded in ``stages`` where not."""
+        need = STEP_UNITS[step] * self.unit
+        if self.permits(need, step.replace("_", " ")):
+            return True
+        stages[step] = {"kept": False, "decided_by": NOT_RUN_FOR_TIME, "expected_s": need,
+                        "at_s": time.perf_counter() - self.t0}
+        return False
+
 
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
-                  show_progress: bool, images: ImageStore,
-                  image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                  show_progress: bool, images: ImageStore, image_ids: list[int],
+                  clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment: (result, the model the joint stage starts from, its
     evidence). Candidates (:data:`CANDIDATES`): the photos' physical cameras each refined as one;
     where that grouped any cameras, every COLMAP camera on its own; and, where some camera is
@@ -86,20 +125,24 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     them and the input (:func:`choose_feature_stage`). Then keypoint adjustment
     (:func:`keypoint_stage`), and the stage once more on the database's own matches
     (:func:`user_tracks_stage`). The denser database grows in ``folder`` (an interrupted run
-    continues it)."""
+    continues it). Every step after the first candidate runs as ``clock`` allows."""
     f, mode = conf.features, conf.intrinsics.mode
     dense = densify(ws, f, folder / DENSE_DB, log, show_progress) if f.densify else ws.database
-    physical = adjust(ws, dense, mode, f, log, show_progress)
+    t = time.perf_counter()
+    physical = adjust(ws, dense, mode, f, log, show_progress, may_continue=clock.permits)
+    clock.unit = time.perf_counter() - t
     if not f.bundle_adjust:
         return physical, physical.rec, ev_in
     candidates = {"feature_stage": physical}
-    if any(len(g.camera_ids) > 1 for g in physical.groups):
+    if any(len(g.camera_ids) > 1 for g in physical.groups) and clock.allows("feature_stage_cameras_apart", stages):
         logger.info("feature stage again with every COLMAP camera on its own")
-        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, mode, f, log, show_progress, layout="apart")
+        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, mode, f, log, show_progress, layout="apart",
+                                                           may_continue=clock.permits)
     apart = candidates.get("feature_stage_cameras_apart", physical)
-    if mode != "none" and any(len(g.image_ids) < f.min_images for g in apart.groups):
+    if (mode != "none" and any(len(g.image_ids) < f.min_images for g in apart.groups)
+            and clock.allows("feature_stage_own_intrinsics", stages)):
         logger.info("feature stage again with every COLMAP camera on its own, refining its own intrinsics")
-        own = adjust(ws, dense, mode, f, log, show_progress, layout="own")
+        own = adjust(ws, dense, mode, f, log, show_progress, layout="own", may_continue=clock.permits)
         if [g.free for g in own.groups] != [g.free for g in apart.groups]:
             candidates["feature_stage_own_intrinsics"] = own
     name, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
@@ -108,12 +151,12 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     stages[pick]["tracks_used"] = True
     feat = candidates[pick]
     start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
-    if conf.keypoints.adjust:
+    if conf.keypoints.adjust and clock.allows("keypoint_adjustment", stages):
         feat, start, ev_start = keypoint_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
-                                               folder, log, show_progress, images, image_ids)
+                                               folder, log, show_progress, images, image_ids, clock)
     if f.densify and f.user_tracks:
         feat, start, ev_start = user_tracks_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
-                                                  folder / USER_TRACKS, log, show_progress, images, image_ids)
+                                                  folder / USER_TRACKS, log, show_progress, images, image_ids, clock)
     if conf.featuremetric.adjust and start is not ws.rec:
         feat, start, ev_start = featuremetric_stage(ws, conf, feat, ev_start, ev_in, stages, log, show_progress,
                                                     images, image_ids)
@@ -154,10 +197,11 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
 
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                    ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
-                   show_progress: bool, images: ImageStore,
-                   image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                   show_progress: bool, images: ImageStore, image_ids: list[int],
+                   clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
-    ka, stats = adjusted_features(ws, conf, feat, start, layout, folder, log, show_progress, images, image_ids)
+    ka, stats = adjusted_features(ws, conf, feat, start, layout, folder, log, show_progress, images, image_ids,
+                                  clock)
     ev = evidence(ka.rec, ws, log)
     kept = keypoint_gate(ws, start, ka.rec, ev, ev_start, ev_in, stats, stages)
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
@@ -165,8 +209,8 @@ def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start
 
 def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
-                      show_progress: bool, images: ImageStore,
-                      image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                      show_progress: bool, images: ImageStore, image_ids: list[int],
+                      clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """The feature stage once more on the database's own matches instead of the denser ones: the
     bundle adjustment from the input, with the camera layout the held-out pairs ranked first, then
     keypoint adjustment on those tracks (kept as :func:`keypoint_gate` decides). COLMAP's tracks
@@ -180,12 +224,15 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
     keypoint adjustment). Without held-out pairs it is not tried: the only other judge, the
     database's matches, is what it fits. A failure of this optional candidate (no point
-    triangulated, a non-finite result) leaves the run as it was."""
+    triangulated, a non-finite result) leaves the run as it was; so does ``clock``'s refusal."""
     if not ws.heldout:
         stages[USER_TRACKS] = {"kept": False, "decided_by": "no held-out pairs"}
         return feat, start, ev_start
+    if not clock.allows(USER_TRACKS, stages):
+        return feat, start, ev_start
     try:
-        own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout)
+        own = adjust(ws, ws.database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
+                     may_continue=clock.permits)
     except ColporfError as e:
         logger.warning("feature stage on the database's own matches not kept: %s", e)
         stages[USER_TRACKS] = {"kept": False, "decided_by": "error", "error": str(e)}
@@ -194,7 +241,8 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     entry: dict = {"layout": layout, "groups": [g.describe() for g in own.groups]}
     if conf.keypoints.adjust:
         folder.mkdir(exist_ok=True)
-        ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids)
+        ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids,
+                                      clock)
         ev_ka = evidence(ka.rec, ws, log)
         inner: dict = {}
         if keypoint_gate(ws, own.rec, ka.rec, ev_ka, ev, ev_in, stats, inner,
@@ -240,9 +288,10 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                      image_ids: list[int]) -> tuple[FeatureResult, dict]:
+                      image_ids: list[int], clock: Clock) -> tuple[FeatureResult, dict]:
     """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
-    bundle adjustment again on them, continuing from ``start``; KA's figures."""
+    bundle adjustment again on them, continuing from ``start`` (its rounds as ``clock`` permits);
+    KA's figures."""
     adjusted_db, figures = folder / "database_ka.db", folder / "keypoints.json"
     if adjusted_db.is_file() and figures.is_file():  # left by an interrupted run of the same settings
         stats = json.loads(figures.read_text())
@@ -254,7 +303,7 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
         atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
         write_adjusted(feat.database, adjusted_db, adjusted)
     return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
-                  start=start), stats
+                  start=start, may_continue=clock.permits), stats
 
 
 def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
@@ -293,10 +342,11 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
 
 
 def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
-                            log: Path, show_progress: bool, images: ImageStore,
-                            image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                            log: Path, show_progress: bool, images: ImageStore, image_ids: list[int],
+                            clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
-    (``feature/result.pkl`` is written last: its presence means the stage is complete)."""
+    (``feature/result.pkl`` is written last: its presence means the stage is complete), with the
+    ``clock``'s unit it measured."""
     done = run.feature / "result.pkl"
     if done.is_file():
         try:
@@ -309,18 +359,20 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
         feat = FeatureResult(rec, run.feature / saved["database"] if saved["database"] else ws.database,
                              saved["groups"], saved["log"])
         stages.update(saved["stages"])
+        clock.unit = saved.get("unit_s", 0.0)
         logger.info("feature stage: the saved result of the interrupted run")
         return feat, feat.rec if saved["start_is_feature"] else ws.rec, saved["evidence"]
     run.joint.unlink(missing_ok=True)  # it belongs to a feature stage that is being redone
     run.feature.mkdir(exist_ok=True)
-    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress, images, image_ids)
+    feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress, images, image_ids,
+                                          clock)
     model = run.feature / "model"
     shutil.rmtree(model, ignore_errors=True)
     model.mkdir()
     feat.rec.write_binary(str(model))
     private = feat.database.is_relative_to(run.feature)  # the denser or adjusted database, else the workspace's
     saved = {"database": str(feat.database.relative_to(run.feature)) if private else None, "groups": feat.groups,
-             "log": feat.log, "evidence": ev_start, "start_is_feature": start is feat.rec,
+             "log": feat.log, "evidence": ev_start, "start_is_feature": start is feat.rec, "unit_s": clock.unit,
              "stages": {k: v for k, v in stages.items() if k.startswith(("input", "feature", "keypoint",
                                                                             USER_TRACKS))}}
     atomic_write(done, lambda tmp: tmp.write_bytes(pickle.dumps(saved)))
@@ -375,7 +427,7 @@ def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, b
 
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                    image_ids: list[int]) -> FeatureResult | None:
+                    image_ids: list[int], clock: Clock) -> FeatureResult | None:
     """The decided feature stage (``start``, its layout and tracks) fitted again with the held-out
     pairs in too, so the written cameras and points use every pair: holding 10 % out cost
     DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is
@@ -400,7 +452,8 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
                                        image_ids, conf.keypoints, show_progress)
         write_adjusted(database, folder / "database_all_ka.db", adjusted)
         database = folder / "database_all_ka.db"
-    refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start)
+    refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start,
+                   may_continue=clock.permits)
     if stages.get(FEATUREMETRIC, {}).get("kept"):  # and the featuremetric BA on those tracks
         rec, _ = featuremetric_ba(refit.rec, database, images, image_ids, conf.keypoints, conf.featuremetric,
                                   show_progress, intrinsics_blocks(refit.rec, refit.groups, conf.featuremetric))
@@ -494,7 +547,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     check_overlap(out_dir, [sparse_dir, images_dir, database])
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
-    settings = {k: v for k, v in conf.to_dict().items() if k != "checkpoint_every"}
+    settings = {k: v for k, v in conf.to_dict().items() if k not in ("checkpoint_every", "time_budget")}
     names = [rec.images[i].name for i in rec.reg_image_ids()]
     fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
     final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
@@ -521,8 +574,9 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
                 ev_in.mean_reprojection_error_px, ev_in.observations)
 
     t = time.perf_counter()
+    clock = Clock(t0, conf.time_budget)
     feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress, images,
-                                                    image_ids)
+                                                    image_ids, clock)
     timings["feature_stage"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -548,10 +602,11 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
         joint_not_run(ws, start, stages, by_default=budget_by_default)
     timings["joint_stage"] = time.perf_counter() - t
     chosen, refit = decided, None
-    if refittable and decided is start:  # the joint stage is fitted to 90 % of the pairs: not refitted
+    # a kept joint stage is fitted to 90 % of the pairs and not refitted
+    if refittable and decided is start and clock.allows("refit_all_pairs", stages):
         t = time.perf_counter()
         refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, run.feature, log, show_progress, images,
-                                image_ids)
+                                image_ids, clock)
         if refit is not None:
             feat, chosen = refit, refit.rec
         timings["refit_all_pairs"] = time.perf_counter() - t

@@ -70,8 +70,12 @@ STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
                "featuremetric_ba": "featuremetric bundle adjustment", "refit_all_pairs": "refit on all pairs"}
 
 
+NOT_RUN_FOR_TIME = "not run: time budget"  # a stage's decided_by where the run's time budget left it out
+
+
 def summary_line(summary: dict) -> str:
-    """The run in one line: stages kept, held-out Sampson input -> output, rotation change, regrouping."""
+    """The run in one line: stages kept, held-out Sampson input -> output, rotation change, regrouping,
+    the steps the time budget left out."""
     kept = ", ".join(STAGE_NAMES.get(k, k) for k in summary["stages_kept"]) or "no stage (the output is the input)"
     held = summary["heldout_sampson_px"]
     if held["input"] is not None:
@@ -84,8 +88,10 @@ def summary_line(summary: dict) -> str:
     regroup = ("; cameras regrouped: " + ", ".join(
         f"{len(g['camera_ids'])} as one" + (f" ({len(g['turned'])} turned)" if g["turned"] else "") for g in groups)
         if groups else "")
+    skipped = summary.get("not_run_for_time", [])
+    timed_out = f"; not run for the time budget: {', '.join(STAGE_NAMES.get(k, k) for k in skipped)}" if skipped else ""
     return (f"kept: {kept}; {held_txt}; rotation change mean {summary['mean_rotation_change_deg']:.3f} / max"
-            f" {summary['max_rotation_change_deg']:.3f} deg{regroup}")
+            f" {summary['max_rotation_change_deg']:.3f} deg{regroup}{timed_out}")
 
 
 def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolmap.Reconstruction,
@@ -136,6 +142,7 @@ def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolma
                     "mean_reprojection_error_px": float(final.compute_mean_reprojection_error()),
                     "stages_kept": [k for k, v in stages.items() if k != "input" and v.get("kept")],
                     "heldout_sampson_px": heldout, "cameras_regrouped": regrouped,
+                    "not_run_for_time": [k for k, v in stages.items() if v.get("decided_by") == NOT_RUN_FOR_TIME],
                     "num_frames": len({rec.images[i].frame_id for i in ids}), "rigs": describe_rigs(rec, final)},
         "stages": stages,
         "feature_rounds": feat.log,

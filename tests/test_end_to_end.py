@@ -80,6 +80,31 @@ def test_report_is_complete(default_refine: dict):
     assert summary["line"] in default_refine["result"].output  # the run's last words
     refit = report["stages"].get("refit_all_pairs")  # the decided feature stage, fitted again on every pair
     assert refit["kept"] and refit["pairs_added"] == held["pairs"] and out_px["refit_on_all_pairs"]
+    assert summary["not_run_for_time"] == []  # the bundled scene is far inside the time budget
+
+
+def test_a_spent_time_budget_leaves_out_the_optional_steps_and_says_so(perturbed_project: Path, tmp_path: Path):
+    """A budget the first candidate alone exhausts (1 s): keypoint adjustment, the database's own
+    tracks and the refit on all pairs do not start; the output is the candidate the held-out pairs
+    chose, complete, and the report and the run's last line name what was left out."""
+    out = tmp_path / "out"
+    result = run_cli("refine", perturbed_project / "sparse" / "0", perturbed_project / "images", "-o", out,
+                     "--device", "cpu", "--set", "time_budget=1", "-q")
+    assert result.exit_code == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    summary, stages = report["summary"], report["stages"]
+    assert summary["not_run_for_time"] == ["keypoint_adjustment", "user_tracks", "refit_all_pairs"]
+    for k in summary["not_run_for_time"]:
+        assert stages[k]["decided_by"] == "not run: time budget" and not stages[k]["kept"]
+        assert stages[k]["expected_s"] > 0 and stages[k]["at_s"] > 1
+    assert summary["stages_kept"] == ["feature_stage"] and not summary["heldout_sampson_px"]["refit_on_all_pairs"]
+    assert summary["line"].endswith("; not run for the time budget: keypoint adjustment, feature stage on the"
+                                    " database's own matches, refit on all pairs")
+    assert summary["line"] in result.output
+    before, after = evaluate(perturbed_project / "sparse" / "0"), evaluate(out)
+    print(f"rotation error {before['rotation_deg']['mean']:.4f} -> {after['rotation_deg']['mean']:.4f} deg")
+    assert after["rotation_deg"]["mean"] <= 0.1 * before["rotation_deg"]["mean"]
+    assert pycolmap.Reconstruction(str(out)).num_points3D() > 1000
 
 
 def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_path: Path):

@@ -13,9 +13,11 @@ import pytest
 from colporf import ColporfError, features
 
 from colporf.cameras import physical_groups, set_freedom
-from colporf.colmap_io import read_matches
+from colporf.colmap_io import read_matches, read_model
 from colporf.config import FeatureConfig
-from colporf.features import MIN_SIFT_SIZE, bundle_adjust, dense_database, densify, sift_image_size
+from colporf.evaluate import perturb
+from colporf.features import (MIN_MATCH_FEATURES, MIN_SIFT_SIZE, adjust, bundle_adjust, dense_database, densify,
+                              match_features, sift_image_size)
 from colporf.workspace import build_workspace, registered_ids
 from colporf.writer import triangulate
 from conftest import BUNDLED, tree_hashes
@@ -53,6 +55,31 @@ def test_sift_runs_at_the_largest_size_within_the_pixel_budget():
     side = sift_image_size(photos, conf)
     assert side == math.floor(math.sqrt(conf.sift_pixels / (96 * 0.75)))  # 12 MP * (side / 4000)^2 each
     assert sift_image_size([(4000, 3000)] * 100000, conf) == MIN_SIFT_SIZE  # the floor, not coarser
+
+
+def test_matching_features_shrink_with_the_pairs_within_both_budgets():
+    conf = FeatureConfig()
+    assert match_features(994, conf) == int(math.sqrt(1e11 / 994))  # tank: the squared budget, as before
+    assert match_features(1400, conf) == int(math.sqrt(1e11 / 1400))  # both budgets meet at 1440 pairs
+    assert match_features(4500, conf) == int(1.2e7 / 4500)  # a video matched exhaustively: the work budget
+    assert match_features(50_000, conf) == MIN_MATCH_FEATURES  # never below the floor ...
+    assert match_features(10**6, conf) == int(math.sqrt(1e11 / 1e6))  # ... unless the squared budget says so
+    assert match_features(0, conf) == conf.max_features
+
+
+def test_bundle_adjustment_rounds_stop_where_the_time_budget_says(tmp_path: Path):
+    """Poses 3 deg off: the first triangulation keeps few tracks, the first round recovers most, so
+    a second runs, unless ``may_continue`` (the run's clock) refuses it."""
+    rec = perturb(read_model(BUNDLED / "sparse" / "0"), 3.0, 0.03, 0)
+    ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
+    asked: list[float] = []
+    free = adjust(ws, ws.database, "all", FeatureConfig(), tmp_path / "log", False)
+    stopped = adjust(ws, ws.database, "all", FeatureConfig(), tmp_path / "log", False,
+                     may_continue=lambda seconds: asked.append(seconds) or False)
+    assert len(free.log) > 2 and free.log[1]["observations"] > 2 * free.log[0]["observations"]
+    assert [r["round"] for r in stopped.log] == [0, 1] and stopped.log[1]["stopped_by"] == "time budget"
+    assert asked == [pytest.approx(stopped.log[1]["seconds"] - stopped.log[0]["seconds"])]
+    assert stopped.rec.num_points3D() > 0 and "stopped_by" not in free.log[-1]
 
 
 def test_the_pixel_budget_reaches_the_extraction(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):

@@ -4,6 +4,7 @@ a gain."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
 from colporf.evidence import Evidence, evidence, heldout_distances, significantly_lower
 from colporf.features import FeatureResult, adjust, bundle_adjust
-from colporf.refine import USER_TRACKS, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
+from colporf.refine import USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
 from colporf.workspace import (build_workspace, registered_ids, split_heldout, to_user_names,
                                with_user_heldout_pairs)
 from colporf.writer import triangulate
@@ -141,7 +142,7 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
         ev_in, ev_other = evidence(ws.rec, ws, log), evidence(other.rec, ws, log)
         stages = {"feature_stage": {"kept": True, "tracks_used": True}}
         feat, start, _ = user_tracks_stage(ws, conf, other, other.rec, ev_other, ev_in, "physical", stages,
-                                           folder / USER_TRACKS, log, False, images, ids)
+                                           folder / USER_TRACKS, log, False, images, ids, Clock(0.0, 0.0))
         own = stages[USER_TRACKS]
         results[biased] = (err(other.rec, ws), err(start, ws), own["heldout"]["sampson_px"])
         print(biased, results[biased])
@@ -150,7 +151,8 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
             assert feat.database == folder / USER_TRACKS / "database_ka.db"  # its keypoint adjustment kept
             assert stages["feature_stage"]["kept"] is False and stages["feature_stage"]["replaced_by"] == USER_TRACKS
             assert err(start, ws) < 0.5 * err(other.rec, ws)
-            refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, folder, log, False, images, ids)
+            refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, folder, log, False, images, ids,
+                                    Clock(0.0, 0.0))
             assert refit is not None and stages["refit_all_pairs"]["kept"]
             assert len(read_matches(refit.database, ids).pairs) == len(ws.pairs) + len(ws.heldout)
             assert err(refit.rec, ws) < 0.5 * err(other.rec, ws)
@@ -175,13 +177,25 @@ def test_a_failing_own_matches_stage_leaves_the_run_as_it_was(tmp_path: Path, mo
     monkeypatch.setattr(cref, "adjust", fails)
     stages: dict = {}
     out = user_tracks_stage(ws, RefineConfig(), feat, ws.rec, ev, ev, "physical", stages, tmp_path / "own",
-                            tmp_path / "log", False, None, sorted(ws.names))
+                            tmp_path / "log", False, None, sorted(ws.names), Clock(0.0, 0.0))
     assert out == (feat, ws.rec, ev)
     assert stages[USER_TRACKS]["kept"] is False and "no 3D point" in stages[USER_TRACKS]["error"]
     # without held-out pairs it is not tried: the database's matches would judge it on what it fits
     whole = build_workspace(read_model(BUNDLED / "sparse" / "0"), BUNDLED / "images", BUNDLED / "database.db",
                             tmp_path / "whole")
     stages = {}
-    assert user_tracks_stage(whole, RefineConfig(), feat, whole.rec, ev, ev, "physical", stages, tmp_path / "own",
-                             tmp_path / "log", False, None, sorted(whole.names)) == (feat, whole.rec, ev)
+    out = user_tracks_stage(whole, RefineConfig(), feat, whole.rec, ev, ev, "physical", stages, tmp_path / "own",
+                            tmp_path / "log", False, None, sorted(whole.names), Clock(0.0, 0.0))
+    assert out == (feat, whole.rec, ev)
     assert stages[USER_TRACKS] == {"kept": False, "decided_by": "no held-out pairs"}
+
+
+def test_the_clock_starts_an_optional_step_only_if_it_ends_within_the_budget():
+    stages: dict = {}
+    clock = Clock(time.perf_counter() - 100.0, budget=150.0, unit=30.0)  # 100 s spent
+    assert clock.allows("feature_stage_cameras_apart", stages) and stages == {}  # 1 unit: 130 s
+    assert not clock.allows("keypoint_adjustment", stages)  # 2 units: 160 s
+    entry = stages["keypoint_adjustment"]
+    assert entry["kept"] is False and entry["decided_by"] == "not run: time budget"
+    assert entry["expected_s"] == 60.0 and 100.0 <= entry["at_s"] < 110.0
+    assert Clock(time.perf_counter() - 1e6, budget=0.0, unit=1e6).allows("refit_all_pairs", stages)  # 0: no budget
