@@ -80,7 +80,7 @@ def run_scene(name: str, tracks: str, descriptors: list[str], intrinsics: str, w
     images = load_images(rec, ids, images_dir, conf.render.max_image_size, show_progress)
     ev_in = evidence(ws.rec, ws, log)
     t0, stages = time.perf_counter(), {}
-    clock = cref.Clock(time.perf_counter(), 0.0)  # no time budget: every step, whatever it takes
+    clock = cref.Clock(t0, 0.0)  # no time budget: every step, whatever it takes
     feat, start, ev_start = cref.feature_stage(ws, conf, ev_in, stages, root / "feature", log, show_progress, images,
                                                ids, clock)
     feature_s = time.perf_counter() - t0
