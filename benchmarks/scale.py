@@ -175,7 +175,7 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
 @click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
 @click.option("--neighbours", default=NEIGHBOURS, show_default=True, type=click.IntRange(1, None),
               help="Ring neighbours on each side that a view is matched with.")
-@click.option("--work", type=click.Path(path_type=Path), default=None, help="Keep the captures here.")
+@click.option("--work", type=click.Path(path_type=Path), default=None, help="Folder for the temporary captures (deleted afterwards).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
 @click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image.")
 def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours: int, work: Path | None,

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 from pathlib import Path
 
 import pycolmap
 import pytest
+import torch
 from click.testing import CliRunner, Result
 
 from colporf.cameras import WITH_K2
@@ -16,6 +18,26 @@ from colporf.evaluate import perturb
 
 BUNDLED = Path(__file__).resolve().parents[1] / "examples" / "scene"
 PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED = 1.0, 0.01, 0
+
+
+SHARED_REFINES = ("default_refine", "rig_refine")  # session fixtures worth computing once: a refine each
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """One torch thread per xdist worker: two workers on 2 cores with torch's default 2 threads
+    each oversubscribe them, and torch's threads then wait on each other (the ablation: 83 s alone,
+    312 s beside the fuzz sample)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Groups for ``pytest -n 2 --dist loadgroup`` (the README's test command): each module's tests on
+    one worker, so its module fixtures are built once, except that every test of a shared refine
+    (``SHARED_REFINES``) joins that refine's worker, so the refine runs once."""
+    for item in items:
+        shared = [f for f in SHARED_REFINES if f in item.fixturenames]
+        item.add_marker(pytest.mark.xdist_group(shared[0] if shared else item.module.__name__))
 
 
 def run_cli(*args: str) -> Result:

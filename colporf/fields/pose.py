@@ -121,7 +121,8 @@ def pose_preconditioner(scene: "Scene", pad: float, max_points: int = 256) -> Te
                 out.append((f0[cam] * x[:, :2] / x[:, 2:].clamp_min(1e-6) + c0[cam]).reshape(-1))
             return torch.cat(out)
 
-        J = torch.autograd.functional.jacobian(project, torch.zeros(6, dtype=torch.float64))
+        J = torch.autograd.functional.jacobian(project, torch.zeros(6, dtype=torch.float64), vectorize=True,
+                                               strategy="forward-mode")  # 6 inputs: 6 passes, not one per output
         sigma[f] = J.T @ J / points
         seen[f] = True
     if not seen.any():
