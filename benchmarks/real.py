@@ -23,19 +23,18 @@ figures.
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 from pathlib import Path
 
 import click
-import cv2
 import numpy as np
 from timing import timed
 
 import colporf  # noqa: F401  (system zlib before pycolmap)
-import pycolmap
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from variants import upscaled  # noqa: E402
 REAL = ROOT.parent / "shared" / "data" / "real"
 BUNDLED = ROOT / "examples" / "scene"
 CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute)
@@ -44,54 +43,6 @@ CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute
     "mouse": ("mouse/sparse/0", "mouse/images", "mouse/database.db"),  # COLMAP 3.8 schema
     "bundled": (BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),  # for --quick
 }
-
-
-def upscaled(paths: tuple[Path, Path, Path], factor: float, dest: Path) -> tuple[Path, Path, Path]:
-    """The capture at ``factor`` times its size in ``dest`` (made once): model, images, database.
-    Pixel coordinates (corner origin) scale by the factor, so every match stays where it was."""
-    model, images, database = paths
-    out = dest / "sparse" / "0", dest / "images", dest / "database.db"
-    if (dest / "complete").exists():
-        return out
-    shutil.rmtree(dest, ignore_errors=True)
-    out[0].mkdir(parents=True)
-    out[1].mkdir()
-    rec = pycolmap.Reconstruction(model)
-    for cam in rec.cameras.values():
-        cam.rescale(factor)
-    for img in rec.images.values():
-        for p in img.points2D:
-            p.xy = p.xy * factor
-    rec.write(out[0])
-    for f in sorted(images.iterdir()):
-        im = cv2.imread(str(f), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        size = (round(im.shape[1] * factor), round(im.shape[0] * factor))
-        jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95] if f.suffix.lower() in (".jpg", ".jpeg") else []
-        cv2.imwrite(str(out[1] / f.name), cv2.resize(im, size, interpolation=cv2.INTER_CUBIC), jpeg)
-    shutil.copy(database, out[2])
-    S = np.diag([factor, factor, 1.0])  # x_new = S x_old (homogeneous)
-    Si = np.linalg.inv(S)
-    db = pycolmap.Database.open(out[2])
-    try:
-        for cam in db.read_all_cameras():
-            cam.rescale(factor)
-            db.update_camera(cam)
-        for img in db.read_all_images():
-            kp = db.read_keypoints(img.image_id).copy()
-            # x, y and the affine shape (6 columns) or the scale (4 columns: x, y, scale, orientation)
-            kp[:, :kp.shape[1] if kp.shape[1] != 4 else 3] *= factor
-            db.update_keypoints(img.image_id, kp.astype(np.float32))
-        pair_ids, geoms = db.read_two_view_geometries()
-        for pair_id, g in zip(pair_ids, geoms):
-            if g.F is not None:
-                g.F = Si.T @ g.F @ Si
-            if g.H is not None:
-                g.H = S @ g.H @ Si
-            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
-    finally:
-        db.close()
-    (dest / "complete").touch()
-    return out
 
 
 def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0) -> dict:

@@ -5,7 +5,6 @@ the stored colour."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -26,6 +25,8 @@ from colporf.refine import choose_feature_stage, load_scene
 from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
 from variants import DISTORTION, TRUE, distorted, layouts, overfitted, radial, upscaled
+
+BUNDLED_PROJECT = BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"
 
 
 def refine(project: Path, tmp_path: Path) -> tuple[pycolmap.Reconstruction, dict, dict]:
@@ -135,9 +136,8 @@ def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):
     conf.render.max_image_size = 0  # full resolution: the worst case
     small = load_scene(pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0")), BUNDLED / "images",
                        BUNDLED / "database.db", tmp_path / "ws1", conf)
-    big_project = upscaled(tmp_path / "big", factor)
-    big = load_scene(pycolmap.Reconstruction(str(big_project / "sparse" / "0")), big_project / "images",
-                     big_project / "database.db", tmp_path / "ws2", conf)
+    model, images, database = upscaled(BUNDLED_PROJECT, factor, tmp_path / "big")
+    big = load_scene(pycolmap.Reconstruction(str(model)), images, database, tmp_path / "ws2", conf)
     px_small, px_big = len(small.rgb), len(big.rgb)
     assert px_big == factor**2 * px_small
     per_pixel = (big.nbytes() - small.nbytes()) / (px_big - px_small)
@@ -145,8 +145,7 @@ def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):
           f" {px_big} px: {per_pixel:.3f} B per added pixel")
     assert per_pixel <= 3.01
     conf.render.max_image_size = 640  # the cap: stored at 640x480, rays still through the full cameras
-    capped = load_scene(pycolmap.Reconstruction(str(big_project / "sparse" / "0")), big_project / "images",
-                        big_project / "database.db", tmp_path / "ws3", conf)
+    capped = load_scene(pycolmap.Reconstruction(str(model)), images, database, tmp_path / "ws3", conf)
     assert len(capped.rgb) == 4 * px_small
     assert float(capped.pix_scale.max()) == float(capped.pix_scale.min()) == factor / 2
 
@@ -163,17 +162,11 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
 
 
-def test_real_benchmark_derives_a_capture_at_a_larger_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    """benchmarks/real.py --upscale's derived capture: images, cameras, the model's observations and
-    the database's keypoints and two-view geometries at twice the size, every match where it was."""
-    root = Path(__file__).resolve().parents[1]
-    monkeypatch.syspath_prepend(str(root / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("real_benchmark", root / "benchmarks" / "real.py")
-    real = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(real)
+def test_a_capture_derived_at_a_larger_size_keeps_every_match_where_it_was(tmp_path: Path):
+    """``variants.upscaled`` (benchmarks/real.py --upscale's derived capture): images, cameras, the
+    model's observations and the database's keypoints and two-view geometries at twice the size."""
     before = tree_hashes(BUNDLED)
-    model, images, database = real.upscaled((BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),
-                                            2.0, tmp_path / "x2")
+    model, images, database = upscaled(BUNDLED_PROJECT, 2.0, tmp_path / "x2")
     assert tree_hashes(BUNDLED) == before
     shutil.copy(BUNDLED / "database.db", tmp_path / "bundled.db")  # pycolmap writes to a database it opens
     src, big = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0")), pycolmap.Reconstruction(str(model))

@@ -11,6 +11,8 @@
   length, distortion), with each pose fitted to its wrong camera, as a per-image SfM leaves them;
 - ``rig``: the scene seen by a 2- or 3-camera rig (COLMAP 4 rigs and frames), the non-reference
   sensors' views rendered by examples/make_scene.py's ray tracer, keypoints and matches by COLMAP.
+- ``upscaled``: any project at a larger size, every match where it was (benchmarks/real.py
+  --upscale: tank at 4000x3000, the 12 MP capture no one here has).
 
 ``distorted`` and ``layouts`` keep the bundled database's keypoints (moved exactly like the
 pixels) and verified matches, and a ground truth (``gt/``) transformed the same way. Poses are
@@ -202,30 +204,52 @@ def layouts(root: Path) -> Path:
     return finish(root, gt)
 
 
-def upscaled(root: Path, factor: int) -> Path:
-    """The bundled project at ``factor`` times the resolution (cameras and keypoints scaled)."""
-    src = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
-    kps, pairs = read_bundled_db()
-    (root / "images").mkdir(parents=True)
-    rec = pycolmap.Reconstruction(src)
+def upscaled(paths: tuple[Path, Path, Path], factor: float, dest: Path) -> tuple[Path, Path, Path]:
+    """The capture at ``factor`` times its size in ``dest`` (made once): model, images, database.
+    Pixel coordinates (corner origin) scale by the factor, so every match stays where it was."""
+    model, images, database = paths
+    out = dest / "sparse" / "0", dest / "images", dest / "database.db"
+    if (dest / "complete").exists():
+        return out
+    shutil.rmtree(dest, ignore_errors=True)
+    out[0].mkdir(parents=True)
+    out[1].mkdir()
+    rec = pycolmap.Reconstruction(model)
     for cam in rec.cameras.values():
-        p = np.array(cam.params)
-        p[:3] *= factor  # SIMPLE_RADIAL f, cx, cy
-        cam.width, cam.height, cam.params = cam.width * factor, cam.height * factor, p
-    cameras, ids = {}, {}
-    for image in src.images.values():
-        img = cv2.imread(str(BUNDLED / "images" / image.name))
-        cv2.imwrite(str(root / "images" / image.name), cv2.resize(img, None, fx=factor, fy=factor,
-                                                                  interpolation=cv2.INTER_CUBIC))
-        kp = kps[image.name].copy()
-        kp[:, :2] *= factor
-        kps[image.name], cameras[image.name], ids[image.name] = kp, rec.cameras[image.camera_id], image.image_id
-    for point_id in list(rec.point3D_ids()):
-        rec.delete_point3D(point_id)
-    write_db(root / "database.db", cameras, ids, kps, pairs)
-    (root / "sparse" / "0").mkdir(parents=True)
-    rec.write_binary(str(root / "sparse" / "0"))
-    return root
+        cam.rescale(factor)
+    for img in rec.images.values():
+        for p in img.points2D:
+            p.xy = p.xy * factor
+    rec.write(out[0])
+    for f in sorted(images.iterdir()):
+        im = cv2.imread(str(f), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        size = (round(im.shape[1] * factor), round(im.shape[0] * factor))
+        jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95] if f.suffix.lower() in (".jpg", ".jpeg") else []
+        cv2.imwrite(str(out[1] / f.name), cv2.resize(im, size, interpolation=cv2.INTER_CUBIC), jpeg)
+    shutil.copy(database, out[2])
+    S = np.diag([factor, factor, 1.0])  # x_new = S x_old (homogeneous)
+    Si = np.linalg.inv(S)
+    db = pycolmap.Database.open(out[2])
+    try:
+        for cam in db.read_all_cameras():
+            cam.rescale(factor)
+            db.update_camera(cam)
+        for img in db.read_all_images():
+            kp = db.read_keypoints(img.image_id).copy()
+            # x, y and the affine shape (6 columns) or the scale (4 columns: x, y, scale, orientation)
+            kp[:, :kp.shape[1] if kp.shape[1] != 4 else 3] *= factor
+            db.update_keypoints(img.image_id, kp.astype(np.float32))
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pair_id, g in zip(pair_ids, geoms):
+            if g.F is not None:
+                g.F = Si.T @ g.F @ Si
+            if g.H is not None:
+                g.H = S @ g.H @ Si
+            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
+    finally:
+        db.close()
+    (dest / "complete").touch()
+    return out
 
 
 OVERFIT_FOCAL, OVERFIT_K = 0.08, 0.03  # per-image focal length off by up to 8 %, radial k up to +-0.03
