@@ -6,6 +6,17 @@
     python benchmarks/real.py --quick                # the bundled scene, 20 iterations, no KA or refit
                                                      # (the suite runs it)
     python benchmarks/real.py --captures tank --upscale 6.25   # tank at 4000x3000 (12 MP)
+    python benchmarks/real.py --captures tank-one,mouse-one --score-removed 0.1   # one-camera projects,
+                                                     # scored on 10 % of the pairs deleted before the run
+
+``tank-one`` and ``mouse-one`` are derived from tank and mouse (their landscape photos) as a user
+with COLMAP's ``single_camera`` gets them: one SIMPLE_RADIAL camera, the databases' keypoints and
+verified pairs, pycolmap's incremental mapper (tests/variants.py ``one_camera``; under a minute each).
+
+``--score-removed F`` deletes a random share F of the verified pairs from a copy of each database
+before the run, and scores those pairs' matches (mean capped Sampson distance, px) under the input
+and the output afterwards: pairs the run never saw and did not choose, as a user who holds out pairs
+of their own sees it. The input's SfM did see them (it fitted the whole database).
 
 ``--upscale S`` first derives each capture at S times its size (images bicubic, cameras, the model's
 observations and the database's keypoints and two-view geometries scaled), a stand-in for
@@ -23,6 +34,8 @@ figures.
 from __future__ import annotations
 
 import json
+import shutil
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -31,10 +44,14 @@ import numpy as np
 from timing import timed
 
 import colporf  # noqa: F401  (system zlib before pycolmap)
+import pycolmap
+from colporf.colmap_io import MIN_INLIERS, VERIFIED
+from colporf.evidence import heldout_distances
+from colporf.workspace import HeldOutPair
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from variants import upscaled  # noqa: E402
+from variants import one_camera, read_db, upscaled  # noqa: E402
 REAL = ROOT.parent / "shared" / "data" / "real"
 BUNDLED = ROOT / "examples" / "scene"
 CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute)
@@ -43,14 +60,50 @@ CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute
     "mouse": ("mouse/sparse/0", "mouse/images", "mouse/database.db"),  # COLMAP 3.8 schema
     "bundled": (BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"),  # for --quick
 }
+ONE_CAMERA = {"tank-one": ("tank", None), "mouse-one": ("mouse", (1920, 1440))}  # name -> capture, photo size
 
 
-def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0) -> dict:
-    model, images, database = (REAL / p for p in CAPTURES[name])
+def without_pairs(model: Path, database: Path, share: float, dest: Path,
+                  seed: int = 0) -> tuple[Path, list[HeldOutPair]]:
+    """``dest``/database.db: a copy of ``database`` without a random ``share`` of the verified pairs
+    between ``model``'s registered images (deleted with sqlite3: the user's schema stays as it was),
+    and those pairs' matches (model image ids) for :func:`colporf.evidence.heldout_distances`.
+    colporf's own held-out pairs are a hash of the image names: this is another split."""
+    rec = pycolmap.Reconstruction(model)
+    by_name = {im.name: i for i, im in rec.images.items() if im.has_pose}
+    kps, pairs = read_db(database)
+    verified = [(a, b, np.asarray(g.inlier_matches).reshape(-1, 2)) for a, b, g in pairs
+                if a in by_name and b in by_name and g.config in VERIFIED and len(g.inlier_matches) >= MIN_INLIERS]
+    rng = np.random.default_rng(seed)
+    picked = [verified[k] for k in sorted(rng.choice(len(verified), int(share * len(verified)), replace=False))]
+    dest.mkdir(parents=True, exist_ok=True)
+    out = dest / "database.db"
+    shutil.copyfile(database, out)
+    con = sqlite3.connect(out)
+    try:
+        ids = dict(con.execute("SELECT name, image_id FROM images"))
+        gone = [(pycolmap.image_pair_to_pair_id(ids[a], ids[b]),) for a, b, _ in picked]
+        con.executemany("DELETE FROM two_view_geometries WHERE pair_id = ?", gone)
+        con.executemany("DELETE FROM matches WHERE pair_id = ?", gone)
+        con.commit()
+    finally:
+        con.close()
+    return out, [HeldOutPair(by_name[a], by_name[b], kps[a][m[:, 0], :2].astype(np.float64),
+                             kps[b][m[:, 1], :2].astype(np.float64)) for a, b, m in picked]
+
+
+def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0, removed: float = 0.0) -> dict:
+    capture, size = ONE_CAMERA.get(name, (name, None))
+    model, images, database = (REAL / p for p in CAPTURES[capture])
+    if capture != name:
+        model, images, database = one_camera((model, images, database), out_root / f"{name}-input", size)
     out = out_root / name
     if factor != 1.0:
         model, images, database = upscaled((model, images, database), factor, out_root / f"{name}-x{factor:g}-input")
         out = out_root / f"{name}-x{factor:g}"
+    held: list[HeldOutPair] = []
+    if removed:
+        database, held = without_pairs(model, database, removed, out_root / f"{out.name}-removed")
     cmd = [str(Path(sys.executable).with_name("colporf")), "refine", str(model), str(images), "-o", str(out),
            "--database", str(database), "--overwrite", "-q", *extra]
     code, wall, peak, stderr = timed(cmd)
@@ -63,6 +116,12 @@ def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0) -> dic
         rot = np.array([p["rotation_change_deg"] for p in report["per_image"]])
         row["rotation_change_deg"] = {"mean": float(rot.mean()), "median": float(np.median(rot)), "max": float(rot.max())}
         row["summary"] = report["summary"]
+        if held:
+            d = heldout_distances({"input": pycolmap.Reconstruction(model), "output": pycolmap.Reconstruction(out)},
+                                  held)
+            row["removed_pairs"] = {"pairs": len(held), "matches": len(d["input"]), "input": float(d["input"].mean()),
+                                    "output": float(d["output"].mean()),
+                                    "change_percent": float(100 * (d["output"].mean() / d["input"].mean() - 1))}
     return row
 
 
@@ -74,7 +133,10 @@ def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0) -> dic
               help="The bundled scene, 20 iterations, no keypoint adjustment or refit: the tables' code, in seconds.")
 @click.option("--upscale", type=click.FloatRange(min=1.0), default=1.0, show_default=True,
               help="Run each capture derived at this many times its size (tank 6.25: 4000x3000).")
-def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool, upscale: float) -> None:
+@click.option("--score-removed", "removed", type=click.FloatRange(0.0, 0.5), default=0.0, show_default=True,
+              help="Delete this random share of the verified pairs from each database first; score them after.")
+def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool, upscale: float,
+         removed: float) -> None:
     if quick:
         captures, overrides = "bundled", (*overrides, "iters=20", "keypoints.adjust=false", "features.refit=false")
     elif not REAL.is_dir():
@@ -83,23 +145,26 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool,
     rows = []
     for name in captures.split(","):
         print(f"== {name}", flush=True)
-        row = run(name, out_root, extra, upscale)
+        row = run(name, out_root, extra, upscale, removed)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "stages"}, indent=1), flush=True)
-    print("\n| capture | exit | wall | peak RSS | held-out px in -> out | change | rot change mean / max deg |"
-          " stages kept | cameras regrouped |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| capture | exit | wall | peak RSS | held-out px in -> out | change | removed pairs px in -> out |"
+          " rot change mean / max deg | stages kept | cameras regrouped |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if r["exit"] != 0:
             print(f"| {r['capture']} | {r['exit']} | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | failed: "
-                  f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | |")
+                  f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | | |")
             continue
         s, rc = r["summary"], r["rotation_change_deg"]
         held = s["heldout_sampson_px"]
         groups = ", ".join(f"{len(g['camera_ids'])} as one ({len(g['turned'])} turned)"
                            for g in s["cameras_regrouped"]) or "-"
+        rem = r.get("removed_pairs")
+        rem = (f"{rem['input']:.4f} -> {rem['output']:.4f} ({rem['change_percent']:+.1f} %, {rem['pairs']} pairs)"
+               if rem else "-")
         print(f"| {r['capture']} | 0 | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | {held['input']:.4f} ->"
-              f" {held['output']:.4f} | {held['change_percent']:+.1f} % | {rc['mean']:.3f} / {rc['max']:.3f} |"
+              f" {held['output']:.4f} | {held['change_percent']:+.1f} % | {rem} | {rc['mean']:.3f} / {rc['max']:.3f} |"
               f" {', '.join(s['stages_kept']) or 'none'} | {groups} |")
     print("\n| capture | stage | held-out px | reproj px | observations | kept |")
     print("|---|---|---|---|---|---|")

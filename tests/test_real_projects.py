@@ -24,7 +24,7 @@ from colporf.features import adjust, bundle_adjust, camera_groups, densify
 from colporf.refine import choose_feature_stage, load_scene
 from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
-from variants import DISTORTION, TRUE, distorted, layouts, overfitted, radial, upscaled
+from variants import DISTORTION, TRUE, distorted, layouts, one_camera, overfitted, radial, read_db, upscaled
 
 BUNDLED_PROJECT = BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"
 
@@ -152,14 +152,38 @@ def test_scene_holds_three_bytes_per_pixel(tmp_path: Path):
 
 def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     """benchmarks/real.py --quick (the bundled scene through the same code as tank and mouse) runs
-    and prints the summary table and line, so the real-capture benchmark cannot rot."""
+    and prints the summary table and line, so the real-capture benchmark cannot rot; with
+    --score-removed, the run's database lacks exactly the pairs it scores afterwards."""
     root = Path(__file__).resolve().parents[1]
-    done = subprocess.run([sys.executable, str(root / "benchmarks" / "real.py"), "--quick", "--out", str(tmp_path)],
-                          capture_output=True, text=True, cwd=root / "benchmarks")
+    before = tree_hashes(BUNDLED)
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "real.py"), "--quick", "--score-removed", "0.1",
+                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=root / "benchmarks")
     assert done.returncode == 0, done.stderr[-2000:]
+    assert tree_hashes(BUNDLED) == before
     rows = json.loads((tmp_path / "real.json").read_text())
     assert rows[0]["exit"] == 0 and rows[0]["summary"]["heldout_sampson_px"]["output"] is not None
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
+    removed = rows[0]["removed_pairs"]
+    _, pairs = read_db(BUNDLED / "database.db")
+    _, kept = read_db(tmp_path / "bundled-removed" / "database.db")
+    names = {(a, b) for a, b, _ in pairs}
+    assert {(a, b) for a, b, _ in kept} < names and len(names) - len(kept) == removed["pairs"] > 0
+    assert f"{removed['input']:.4f} -> {removed['output']:.4f}" in done.stdout
+    assert removed["output"] < removed["input"]  # the bundled scene's poses are 1 deg off: pairs it never saw agree
+
+
+def test_a_capture_rebuilt_on_one_camera_registers_its_photos_on_one_camera(tmp_path: Path):
+    """``variants.one_camera`` (benchmarks/real.py tank-one, mouse-one): the photos of one size on
+    one camera, its keypoints and verified pairs, COLMAP's incremental mapper, the input untouched."""
+    before = tree_hashes(BUNDLED)
+    model, images, database = one_camera(BUNDLED_PROJECT, tmp_path / "one")
+    assert tree_hashes(BUNDLED) == before and images == BUNDLED / "images"
+    rec, src = pycolmap.Reconstruction(str(model)), pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
+    assert len(rec.cameras) == 1 and rec.num_reg_images() == src.num_reg_images()
+    assert {im.name for im in rec.images.values()} == {im.name for im in src.images.values()}
+    cam = next(iter(rec.cameras.values()))
+    assert cam.model_name == "SIMPLE_RADIAL" and abs(cam.params[0] / src.cameras[1].params[0] - 1) < 0.05
+    assert rec.compute_mean_reprojection_error() < 1.0
 
 
 def test_a_capture_derived_at_a_larger_size_keeps_every_match_where_it_was(tmp_path: Path):

@@ -13,6 +13,9 @@
   sensors' views rendered by examples/make_scene.py's ray tracer, keypoints and matches by COLMAP.
 - ``upscaled``: any project at a larger size, every match where it was (benchmarks/real.py
   --upscale: tank at 4000x3000, the 12 MP capture no one here has).
+- ``one_camera``: any project rebuilt as COLMAP does with ``single_camera``: its photos of one size
+  on one camera, its keypoints and verified matches, pycolmap's incremental mapper (benchmarks/real.py
+  tank-one, mouse-one: the one-camera projects of real photos no one here has).
 
 ``distorted`` and ``layouts`` keep the bundled database's keypoints (moved exactly like the
 pixels) and verified matches, and a ground truth (``gt/``) transformed the same way. Poses are
@@ -248,6 +251,41 @@ def upscaled(paths: tuple[Path, Path, Path], factor: float, dest: Path) -> tuple
             db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), g)
     finally:
         db.close()
+    (dest / "complete").touch()
+    return out
+
+
+def one_camera(paths: tuple[Path, Path, Path], dest: Path,
+               size: tuple[int, int] | None = None) -> tuple[Path, Path, Path]:
+    """The capture in ``dest`` (made once) as a user with ``single_camera`` gets it: the images of the
+    model of ``size`` (default: the most common) on one SIMPLE_RADIAL camera at COLMAP's default
+    prior (focal length 1.2 x the longest side), the database's keypoints and verified pairs
+    between them, and pycolmap's incremental mapper (its largest model). The images folder is the
+    capture's own: the model names only its images of that size."""
+    model, images, database = paths
+    out = dest / "sparse" / "0", images, dest / "database.db"
+    if (dest / "complete").exists():
+        return out
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
+    rec = pycolmap.Reconstruction(model)
+    sizes = {im.name: (rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height)
+             for im in rec.images.values() if im.has_pose}
+    size = size or max(set(sizes.values()), key=list(sizes.values()).count)
+    names = sorted(n for n, s in sizes.items() if s == size)
+    cam = pycolmap.Camera.create(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 1.2 * max(size), *size)
+    kps, pairs = read_db(database)
+    ids = {n: k + 1 for k, n in enumerate(names)}
+    write_db(out[2], {n: cam for n in names}, ids, kps,
+             [(a, b, g) for a, b, g in pairs if a in ids and b in ids])
+    with native_stderr_to(dest / "mapper.log"):
+        models = pycolmap.incremental_mapping(str(out[2]), str(images), str(dest / "sparse"))
+    if not models:
+        raise RuntimeError(f"the incremental mapper found no model for {model} (see {dest / 'mapper.log'})")
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    shutil.rmtree(dest / "sparse")
+    out[0].mkdir(parents=True)
+    best.write(out[0])
     (dest / "complete").touch()
     return out
 
