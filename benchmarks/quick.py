@@ -37,7 +37,8 @@ QUICK: dict[str, tuple[list[str], str]] = {
     "speed.py": (["--quick"], "ms/iter"),
     "stops.py": (["--quick"], "| SIGINT |"),
 }
-SUITE = {"keypoints.py": "tests/test_keypoints.py", "real.py": "tests/test_real_projects.py"}
+SUITE = {"keypoints.py": "tests/test_keypoints.py", "real.py": "tests/test_real_projects.py",
+         "room.py": "tests/test_real_projects.py"}
 LIBRARIES = {"trajectory.py": "dtu.py, curves.py", "timing.py": "export.py, scale.py, real.py",
              "quick.py": "this runner"}
 

@@ -92,11 +92,15 @@ def without_pairs(model: Path, database: Path, share: float, dest: Path,
                              kps[b][m[:, 1], :2].astype(np.float64)) for a, b, m in picked]
 
 
-def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0, removed: float = 0.0) -> dict:
+def project(name: str, out_root: Path) -> tuple[Path, Path, Path]:
+    """A capture's model, images and database (a one-camera capture derived into ``out_root`` once)."""
     capture, size = ONE_CAMERA.get(name, (name, None))
-    model, images, database = (REAL / p for p in CAPTURES[capture])
-    if capture != name:
-        model, images, database = one_camera((model, images, database), out_root / f"{name}-input", size)
+    paths = tuple(REAL / p for p in CAPTURES[capture])
+    return one_camera(paths, out_root / f"{name}-input", size) if capture != name else paths
+
+
+def run(name: str, out_root: Path, extra: list[str], factor: float = 1.0, removed: float = 0.0) -> dict:
+    model, images, database = project(name, out_root)
     out = out_root / name
     if factor != 1.0:
         model, images, database = upscaled((model, images, database), factor, out_root / f"{name}-x{factor:g}-input")

@@ -172,6 +172,21 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     assert removed["output"] < removed["input"]  # the bundled scene's poses are 1 deg off: pairs it never saw agree
 
 
+def test_room_benchmark_quick_mode_bounds_the_held_out_figure(tmp_path: Path):
+    """benchmarks/room.py --quick: on the bundled scene (poses 0.3 deg off), poses fitted to the
+    held-out pairs themselves score far below the input there, and lower still with the cameras'
+    focal length and principal point (0.7 and 1.8 px off the truth) fitted too; the input re-adjusted
+    without those pairs scores above the same re-adjustment with them."""
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "room.py"), "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, cwd=root / "benchmarks")
+    assert done.returncode == 0, done.stderr[-2000:]
+    r = json.loads((tmp_path / "room.json").read_text())["bundled"]
+    assert r["fitted_cameras"] < r["fitted"] < 0.8 * r["input"]
+    assert r["readjusted_all"] < r["readjusted"]
+    assert f"| bundled | {r['pairs']} | {r['matches']} | {r['input']:.4f} |" in done.stdout
+
+
 def test_a_capture_rebuilt_on_one_camera_registers_its_photos_on_one_camera(tmp_path: Path):
     """``variants.one_camera`` (benchmarks/real.py tank-one, mouse-one): the photos of one size on
     one camera, its keypoints and verified pairs, COLMAP's incremental mapper, the input untouched."""
