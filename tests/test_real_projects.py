@@ -175,14 +175,16 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
 def test_room_benchmark_quick_mode_bounds_the_held_out_figure(tmp_path: Path):
     """benchmarks/room.py --quick: on the bundled scene (poses 0.3 deg off), poses fitted to the
     held-out pairs themselves score far below the input there, and lower still with the cameras'
-    focal length and principal point (0.7 and 1.8 px off the truth) fitted too; the input re-adjusted
-    without those pairs scores above the same re-adjustment with them."""
+    focal length and principal point (0.7 and 1.8 px off the truth) fitted too; the same fit on the
+    other pairs comes close to that; the input re-adjusted without the held-out pairs scores above
+    the same re-adjustment with them."""
     root = Path(__file__).resolve().parents[1]
     done = subprocess.run([sys.executable, str(root / "benchmarks" / "room.py"), "--quick", "--out", str(tmp_path)],
                           capture_output=True, text=True, cwd=root / "benchmarks")
     assert done.returncode == 0, done.stderr[-2000:]
     r = json.loads((tmp_path / "room.json").read_text())["bundled"]
     assert r["fitted_cameras"] < r["fitted"] < 0.8 * r["input"]
+    assert r["fitted_cameras"] < r["fitted_others_cameras"] < 0.8 * r["input"]
     assert r["readjusted_all"] < r["readjusted"]
     assert f"| bundled | {r['pairs']} | {r['matches']} | {r['input']:.4f} |" in done.stdout
 

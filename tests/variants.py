@@ -273,7 +273,8 @@ def one_camera(paths: tuple[Path, Path, Path], dest: Path,
              for im in rec.images.values() if im.has_pose}
     size = size or max(set(sizes.values()), key=list(sizes.values()).count)
     names = sorted(n for n, s in sizes.items() if s == size)
-    cam = pycolmap.Camera.create(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 1.2 * max(size), *size)
+    cam = pycolmap.Camera(camera_id=1, model="SIMPLE_RADIAL", width=size[0], height=size[1],
+                          params=[1.2 * max(size), size[0] / 2, size[1] / 2, 0.0])
     kps, pairs = read_db(database)
     ids = {n: k + 1 for k, n in enumerate(names)}
     write_db(out[2], {n: cam for n in names}, ids, kps,
