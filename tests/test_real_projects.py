@@ -169,7 +169,7 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     names = {(a, b) for a, b, _ in pairs}
     assert {(a, b) for a, b, _ in kept} < names and len(names) - len(kept) == removed["pairs"] > 0
     assert f"{removed['input']:.4f} -> {removed['output']:.4f}" in done.stdout
-    assert removed["output"] < removed["input"]  # the bundled scene's poses are 1 deg off: pairs it never saw agree
+    assert removed["output"] < removed["input"]  # the bundled SfM's poses are 0.3 deg off: pairs it never saw agree
 
 
 def test_room_benchmark_quick_mode_bounds_the_held_out_figure(tmp_path: Path):
@@ -195,6 +195,7 @@ def test_a_capture_rebuilt_on_one_camera_registers_its_photos_on_one_camera(tmp_
     before = tree_hashes(BUNDLED)
     model, images, database = one_camera(BUNDLED_PROJECT, tmp_path / "one")
     assert tree_hashes(BUNDLED) == before and images == BUNDLED / "images"
+    assert database.parent == tmp_path / "one" and database.is_file()
     rec, src = pycolmap.Reconstruction(str(model)), pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     assert len(rec.cameras) == 1 and rec.num_reg_images() == src.num_reg_images()
     assert {im.name for im in rec.images.values()} == {im.name for im in src.images.values()}
