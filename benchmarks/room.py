@@ -49,6 +49,7 @@ import torch
 import colporf  # noqa: F401  (system zlib before pycolmap)
 import pycolmap
 from colporf.cameras import checked_unprojection
+from colporf.colmap_io import read_matches
 from colporf.config import RefineConfig
 from colporf.evidence import HELDOUT_CAP, heldout_distances
 from colporf.geometry import sampson_sq, skew, so3_exp
@@ -73,16 +74,8 @@ def readjusted(ws_rec: pycolmap.Reconstruction, database: Path, images: Path, wo
 
 def training_pairs(ws: Workspace) -> list[HeldOutPair]:
     """The verified pairs colporf fits (the workspace database's), as :class:`HeldOutPair`."""
-    db = pycolmap.Database.open(str(ws.database))
-    try:
-        kps = {i: db.read_keypoints(i) for i in ws.names}
-        out = []
-        for a, b in ws.pairs:
-            m = np.asarray(db.read_two_view_geometry(a, b).inlier_matches).reshape(-1, 2)
-            out.append(HeldOutPair(a, b, kps[a][m[:, 0], :2].astype(np.float64), kps[b][m[:, 1], :2].astype(np.float64)))
-    finally:
-        db.close()
-    return out
+    m = read_matches(ws.database, sorted(ws.names))
+    return [HeldOutPair(a, b, m.keypoints[a][k[:, 0]], m.keypoints[b][k[:, 1]]) for (a, b), k in zip(m.pairs, m.index)]
 
 
 def fitted_to(rec: pycolmap.Reconstruction, fit: list[HeldOutPair], score: list[HeldOutPair],
