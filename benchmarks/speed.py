@@ -3,7 +3,8 @@
 paper-faithful one on the same machine, time to the accuracy bar, peak memory.
 
     python benchmarks/speed.py                  # bundled scene, CPU or CUDA (auto)
-    python benchmarks/speed.py --quick          # 1 timed iteration, 20-iteration runs (it cannot rot; not a measure)
+    python benchmarks/speed.py --quick          # 1 timed iteration of 64 rays, 20-iteration runs (it cannot rot;
+                                                # not a measure)
 
 1. Cost: full training iterations (rays, render, losses, backward, Adam) after a warm-up, all grid
    levels on (the most expensive phase), for the ``default`` preset (dense grids to 128^3), the
@@ -107,7 +108,8 @@ def time_to_bar(conf: RefineConfig, project: Path, gt: pycolmap.Reconstruction, 
 @click.option("--warmup", type=click.IntRange(min=0), default=3, show_default=True)
 @click.option("--paper-iters", type=click.IntRange(min=1), default=300, show_default=True,
               help="Budget of the paper preset's time-to-bar run.")
-@click.option("--quick", is_flag=True, help="--iters 1 --warmup 1 --paper-iters 2, the other runs 20 iterations.")
+@click.option("--quick", is_flag=True, help="--iters 1 --warmup 1 --paper-iters 2 at 64 rays, the other runs 20 "
+              "iterations.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--cost-only", is_flag=True, help="Only the per-iteration cost (no time-to-bar runs).")
 @click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads (default: torch's).")
@@ -125,7 +127,11 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
     try:
         rec = read_model(SCENE / "sparse" / "0")
         scene = load_scene(rec, SCENE / "images", SCENE / "database.db", work / "ws", RefineConfig()).to(dev)
-        rows = [time_preset(name, conf, scene, dev, iters, warmup) for name, conf in field_variants().items()]
+        variants = field_variants()
+        if quick:  # the code of every preset, not its cost: the paper preset's 512 rays take 7 s an iteration
+            for conf in variants.values():
+                conf.render.rays = 64
+        rows = [time_preset(name, conf, scene, dev, iters, warmup) for name, conf in variants.items()]
         click.echo(f"device {dev} ({torch.cuda.get_device_name() if dev.type == 'cuda' else 'CPU'}), torch threads "
                    f"{torch.get_num_threads()}, bundled scene ({scene.num_images} images), {iters} timed iterations "
                    f"after {warmup} warm-up")
@@ -154,6 +160,8 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
             conf = confs[name]()
             conf.device, conf.features.densify, conf.features.bundle_adjust = device, False, False
             conf.iters = paper_iters if name == "paper" else 20 if quick else conf.iters
+            if quick and name == "paper":
+                conf.render.rays = 64
             runs.append((f"joint only, {name} preset", 0.5 * start, conf))
         click.echo(f"\ntime to the bar, bundled scene perturbed by {PERTURB[0]} deg (start {start:.3f} deg):")
         for label, bar, conf in runs:

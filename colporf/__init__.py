@@ -5,7 +5,14 @@ the command line (``colporf refine`` / ``colporf evaluate``) is a thin wrapper.
 """
 
 import logging
+import os
 import zlib  # noqa: F401  (before any pycolmap import; see below)
+
+# PyTorch's CPU allocator backs its large blocks (>= 2 MB) with transparent huge pages: the dense
+# grid's gradient is a fresh 34 MB block every iteration, and faulting it in 4 kB pages took a
+# quarter of a CPU iteration (bundled scene, 1 thread: 203 -> 163 ms an iteration, 84 -> 49 ms of
+# it the fixed part). A value the user set is kept; torch reads it when it allocates.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 # pycolmap's wheel links zlib-ng statically, and the system libz.so.1 it pulls in (for
 # libgfortran) gets its internal calls bound into that copy when pycolmap loads it first:

@@ -119,8 +119,6 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
     setup_logging(quiet, verbose)
 
     def job() -> None:
-        from .refine import main as refine_main  # torch import only once the arguments are fine
-
         conf = confs[preset]()
         conf.device, conf.seed = device, seed
         conf.pose.model = pose_model
@@ -133,6 +131,8 @@ def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | N
         if no_feature_stage:
             conf.features.densify = conf.features.bundle_adjust = False
         apply_overrides(conf, list(overrides))
+        from .refine import main as refine_main  # torch (2-3 s) only once the settings are fine
+
         refine_main(conf, sparse_dir, images_dir, out_dir, database=database, overwrite=overwrite,
                     show_progress=not quiet, resume=resume)
         line = json.loads((out_dir / "report.json").read_text())["summary"]["line"]

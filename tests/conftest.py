@@ -18,17 +18,24 @@ from colporf.evaluate import perturb
 
 BUNDLED = Path(__file__).resolve().parents[1] / "examples" / "scene"
 PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED = 1.0, 0.01, 0
+# The joint stage at its cheapest (a 2-level grid to 16^3, 64 rays, 16 pairs): for the tests whose point
+# is mechanics (stops, resumes, concurrent runs, formats), not accuracy. On 1 core 45 ms an iteration
+# against 200 ms with the defaults, and a checkpoint of kilobytes instead of 114 MB.
+TINY_JOINT = {"field.resolutions": "8,16", "render.rays": "64", "render.eikonal_points": "64", "loss.pairs": "16"}
+TINY_JOINT_ARGS = [a for k, v in TINY_JOINT.items() for a in ("--set", f"{k}={v}")]
 
 
 SHARED_REFINES = ("default_refine", "rig_refine")  # session fixtures worth computing once: a refine each
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """One torch thread per xdist worker: two workers on 2 cores with torch's default 2 threads
-    each oversubscribe them, and torch's threads then wait on each other (the ablation: 83 s alone,
-    312 s beside the fuzz sample)."""
+    """One torch thread per xdist worker and per process it starts (OMP_NUM_THREADS: the refines,
+    benchmarks' quick modes and fuzz cases run as subprocesses): two workers on 2 cores with torch's
+    default 2 threads each oversubscribe them, and torch's threads then wait on each other (the
+    ablation: 83 s alone, 312 s beside the fuzz sample)."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         torch.set_num_threads(1)
+        os.environ["OMP_NUM_THREADS"] = "1"
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -34,15 +34,18 @@ import pycolmap
 from PIL import Image
 
 from colporf.config import BOUNDS, RefineConfig
-from conftest import copy_project
+from conftest import TINY_JOINT_ARGS, copy_project
 
 COLPORF = Path(sys.executable).with_name("colporf")
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 # a short run: the point is how colporf meets its input, not the refinement (keypoint adjustment works on
 # the images and keypoints colporf has already read and checked; tests/test_keypoints.py is its own)
 BUDGET = ["--iters", "2", "--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
-          "--set", "render.rays=64", "--set", "field.resolutions=8,16", "--set", "render.eikonal_points=64", "-q"]
-DENSE = ["--set", "features.densify=true", "--set", "features.max_features=400", "--set", "features.max_rounds=1"]
+          *TINY_JOINT_ARGS, "-q"]
+# the cases that reach SIFT: the denser features are read from the images the case mutated; the stage again on the
+# database's own matches and the refit read nothing new
+DENSE = ["--set", "features.densify=true", "--set", "features.max_features=400", "--set", "features.max_rounds=1",
+         "--set", "features.user_tracks=false", "--set", "features.refit=false"]
 FAILURES = ("traceback", "internal-error", "not-one-error-line", "hang", "crash", "modified-input", "half-output",
             "invalid-output")
 

@@ -36,3 +36,10 @@ def test_every_benchmark_script_has_a_quick_mode_that_something_runs():
     for name, test in q.SUITE.items():
         assert f'"{name}"' in (root / test).read_text() and "--quick" in (root / test).read_text(), (name, test)
     assert "benchmarks/quick.py" in (root / ".ci" / "run").read_text()
+
+
+def test_a_quick_mode_that_reads_another_ones_output_comes_after_it():
+    q = load_runner()
+    order = list(q.QUICK)
+    for name, first in q.AFTER.items():
+        assert order.index(first) < order.index(name), (first, name)  # two at a time: it waits for that one

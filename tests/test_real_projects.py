@@ -284,3 +284,30 @@ def test_a_second_radial_term_where_the_lens_has_one(tmp_path: Path, caplog: pyt
     assert [m.split("; ")[-1] for m in caplog.messages if "ran away" in m] == [
         "again without k2", "again with focal length and principal point only", "its intrinsics stay fixed"]
     assert groups[0].free == "none" and groups[0].camera.model_name == "SIMPLE_RADIAL"
+
+
+def test_a_cached_derivation_is_built_once_per_source_and_option(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """tests/variants.py ``cached`` (the rig's 50 s): the second call copies the first build, other
+    options build anew, and a build from other sources replaces the old entries."""
+    import variants
+
+    monkeypatch.setattr(variants, "CACHE", tmp_path / "cache")
+    calls = []
+
+    def scene(root: Path, size: int = 1) -> Path:
+        calls.append(size)
+        root.mkdir(parents=True)
+        (root / "data").write_text("x" * size)
+        return root
+
+    build = variants.cached(scene)
+    build(tmp_path / "a")
+    build(tmp_path / "b", size=1)  # the default, named: the same entry
+    build(tmp_path / "c", size=2)
+    assert calls == [1, 2]
+    assert [(tmp_path / k / "data").read_text() for k in "abc"] == ["x", "x", "xx"]
+    assert len(list((tmp_path / "cache").iterdir())) == 2  # no scratch folder left
+    monkeypatch.setattr(variants, "PERTURB_SEED", variants.PERTURB_SEED + 1)  # other sources
+    build(tmp_path / "d")
+    assert calls == [1, 2, 1] and len(list((tmp_path / "cache").iterdir())) == 1  # both old options' entries gone
+

@@ -24,27 +24,28 @@ import pytest
 import torch
 
 from colporf import ColporfError
-from colporf.config import RefineConfig
+from colporf.config import RefineConfig, apply_overrides
 from colporf.refine import main as refine_main
 from colporf.rundir import Interrupted, StopSignals
 from colporf.writer import check_finite
-from conftest import copy_project, run_cli, tree_hashes
+from conftest import TINY_JOINT, TINY_JOINT_ARGS, copy_project, run_cli, tree_hashes
 
 COLPORF = Path(sys.executable).with_name("colporf")
 # stops and resumes, not accuracy: the workspace's own matches, no keypoint adjustment (its own stop
-# is tested below, with it on)
-FAST = ["--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
-        "--set", "render.rays=256"]
+# is tested below, with it on). FULL_FIELD keeps the default field, for the full-disk tests, whose
+# disk sizes are set by its checkpoint (114 MB); the others add the cheapest joint stage (conftest).
+FULL_FIELD = ["--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
+              "--set", "render.rays=256"]
+FAST = [*FULL_FIELD, *TINY_JOINT_ARGS]
 
 
 def fast_conf(iters: int = 40) -> RefineConfig:
     """A short, deterministic run: one thread for COLMAP, the workspace's own matches, no keypoint
-    adjustment, CPU."""
-    conf = RefineConfig()
+    adjustment, the cheapest joint stage, CPU."""
+    conf = apply_overrides(RefineConfig(), [f"{k}={v}" for k, v in TINY_JOINT.items()])
     conf.iters, conf.device = iters, "cpu"
     conf.features.densify, conf.features.threads = False, 1
     conf.keypoints.adjust = False
-    conf.render.rays = 256
     conf.checkpoint_every = 1e9  # saves only at a stop and after the last iteration
     return conf
 
@@ -244,9 +245,10 @@ def test_signal_stops_cleanly_and_says_what_was_kept(tmp_path: Path, signum: int
     before = tree_hashes(project)
     out = tmp_path / "out"
     densify = "true" if "SIFT" in marker else "false"
-    run = Watched(project / "sparse" / "0", project / "images", "-o", out, "--iters", "60", "--device", "cpu",
-                  "--set", f"features.densify={densify}", "--set", "keypoints.adjust=false",
-                  "--set", "checkpoint_every=1", "-v")
+    # 200 of the cheapest iterations (~9 s): the first checkpoint, a second in, is far from the last
+    args = ("--iters", "200", "--device", "cpu", "--set", f"features.densify={densify}",
+            "--set", "keypoints.adjust=false", "--set", "checkpoint_every=1", *TINY_JOINT_ARGS)
+    run = Watched(project / "sparse" / "0", project / "images", "-o", out, *args, "-v")
     run.wait_for(marker)
     run.proc.send_signal(signum)
     code, stderr = run.finish()
@@ -258,9 +260,7 @@ def test_signal_stops_cleanly_and_says_what_was_kept(tmp_path: Path, signum: int
     assert not out.exists() and not (run_folder(out) / "staging").exists()
     assert tree_hashes(project) == before
     if signum == signal.SIGTERM and "joint" in kept and "re-tri" not in marker:
-        result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "60",
-                         "--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
-                         "--set", "checkpoint_every=1", "--resume", "-q")
+        result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, *args, "--resume", "-q")
         assert result.exit_code == 0, result.stderr
         assert_valid_output(out)
 
@@ -318,7 +318,7 @@ def test_a_second_run_on_the_same_output_stops_at_once(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
     out = tmp_path / "out"
-    first = Watched(*args, "-o", out, "--iters", "60", *FAST)
+    first = Watched(*args, "-o", out, "--iters", "300", *FAST)  # ~15 s: still running when the others try
     first.wait_for("workspace:")
     for extra in ([], ["--overwrite"], ["--resume"]):
         second = run_cli("refine", *args, "-o", out, "--iters", "5", *FAST, *extra, "-q")
@@ -373,7 +373,8 @@ def test_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, small_disk, si
     before = tree_hashes(project)
     disk = small_disk("disk", size_mb)
     out = disk / "out"
-    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "10", *FAST, "-q")
+    result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "10", *FULL_FIELD,
+                     "-q")
     assert result.exit_code == 1
     errors = colporf_lines(result.stderr)  # warnings of the stages before may come first
     assert len(errors) == 1 and errors[0].startswith("colporf: error:") and "Traceback" not in result.stderr

@@ -17,6 +17,10 @@
   on one camera, its keypoints and verified matches, pycolmap's incremental mapper (benchmarks/real.py
   tank-one, mouse-one: the one-camera projects of real photos no one here has).
 
+``rig`` is built once per set of sources (this file, the ray tracer, the library versions) and kept in
+``.cache/derived/`` at the repository's root (``cached``): the suite's rig tests and benchmarks/rig.py
+then copy it instead of rendering and matching it again (~50 s on 2 cores).
+
 ``distorted`` and ``layouts`` keep the bundled database's keypoints (moved exactly like the
 pixels) and verified matches, and a ground truth (``gt/``) transformed the same way. Poses are
 perturbed like the end-to-end test's (1 deg / 1 %).
@@ -24,11 +28,16 @@ perturbed like the end-to-end test's (1 deg / 1 %).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import importlib.util
+import inspect
 import multiprocessing
+import os
 import shutil
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -87,6 +96,49 @@ def write_db(path: Path, cameras: dict[str, pycolmap.Camera], ids: dict[str, int
             db.write_two_view_geometry(ids[a], ids[b], g)
     finally:
         db.close()
+
+
+CACHE = Path(__file__).resolve().parents[1] / ".cache" / "derived"
+
+
+def cached(build: Callable[..., Path]) -> Callable[..., Path]:
+    """``build(root, **options)`` made once and copied to ``root`` after that. An entry's name holds
+    a hash of what the derivation reads that can change (this file, examples/make_scene.py,
+    colporf's perturbation and its settings, the libraries' versions) and one of the options; a
+    build lands whole (written beside the cache, then renamed), so two workers that build it at
+    once both end with one complete copy, and it replaces the entries of older sources."""
+    signature = inspect.signature(build)
+
+    @functools.wraps(build)
+    def wrapper(root: Path, **options: object) -> Path:
+        bound = signature.bind(root, **options)
+        bound.apply_defaults()
+        options = {k: v for k, v in bound.arguments.items() if k != "root"}
+        sources = hashlib.sha256()
+        for source in (Path(__file__), BUNDLED.parent / "make_scene.py", Path(perturb.__code__.co_filename)):
+            sources.update(source.read_bytes())
+        sources.update(repr((pycolmap.__version__, np.__version__, cv2.__version__, PERTURB_DEG, PERTURB_FRAC,
+                             PERTURB_SEED)).encode())
+        version = sources.hexdigest()[:12]
+        chosen = hashlib.sha256(repr(sorted(options.items())).encode()).hexdigest()[:8]
+        entry = CACHE / f"{build.__name__}-{version}-{chosen}"
+        if not entry.is_dir():
+            CACHE.mkdir(parents=True, exist_ok=True)
+            scratch = Path(tempfile.mkdtemp(prefix=f".{entry.name}-", dir=CACHE))
+            try:
+                build(scratch / "scene", **options)
+                os.rename(scratch / "scene", entry)
+            except OSError:
+                if not entry.is_dir():  # not another worker's build landing first
+                    raise
+            finally:
+                shutil.rmtree(scratch, ignore_errors=True)
+            for stale in CACHE.glob(f"{build.__name__}-*"):  # built from other sources
+                if stale.name.split("-")[1] != version:
+                    shutil.rmtree(stale, ignore_errors=True)
+        shutil.copytree(entry, root)
+        return root
+    return wrapper
 
 
 def finish(root: Path, gt: pycolmap.Reconstruction) -> Path:
@@ -344,6 +396,7 @@ def _make_scene_module():
     return ms
 
 
+@cached
 def rig(root: Path, sensors: int = 3) -> Path:
     """The bundled scene seen by a rig of ``sensors`` (2 or 3) cameras, one COLMAP 4 frame per
     instant: the reference sensor at every third bundled view (its images are the bundled ones),
