@@ -10,7 +10,7 @@ import cv2
 import pycolmap
 import pytest
 
-from conftest import copy_project, run_cli
+from conftest import TINY_JOINT_ARGS, copy_project, run_cli
 
 
 def missing_model(p: Path) -> list[str]:
@@ -195,7 +195,8 @@ def test_non_finite_loss_stops_and_writes_nothing(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     out = tmp_path / "out"
     result = run_cli("refine", project / "sparse" / "0", project / "images", "-o", out, "--iters", "20",
-                     "--set", "loss.colour=1e300", "--set", "features.densify=false", "-q")  # inf in float32
+                     "--set", "loss.colour=1e300", "--set", "features.densify=false",  # inf in float32
+                     "--set", "keypoints.adjust=false", *TINY_JOINT_ARGS, "-q")
     assert_clean_failure(result, out, "non-finite loss (total)")
     assert "at iteration 0" in result.stderr
 

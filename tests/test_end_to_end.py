@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 
 from colporf.colmap_io import read_verified_pairs
-from conftest import BUNDLED, camera_layout, run_cli, tree_hashes
+from conftest import BUNDLED, TINY_JOINT_ARGS, camera_layout, run_cli, tree_hashes
 
 
 def evaluate(model: Path) -> dict:
@@ -136,7 +136,7 @@ def test_text_model_in_text_model_out(perturbed_project: Path, tmp_path: Path):
     text = tmp_path / "project" / "sparse" / "0"
     text.mkdir(parents=True)
     pycolmap.Reconstruction(str(perturbed_project / "sparse" / "0")).write_text(str(text))
-    out, short = tmp_path / "out", ["--iters", "10", "--no-feature-stage"]  # the format, not accuracy
+    out, short = tmp_path / "out", ["--iters", "10", "--no-feature-stage", *TINY_JOINT_ARGS]  # the format, not accuracy
     result = run_cli("refine", text, perturbed_project / "images", "-o", out, *short,
                      "--database", perturbed_project / "database.db", "-q")
     assert result.exit_code == 0, result.stderr

@@ -318,7 +318,7 @@ def test_a_second_run_on_the_same_output_stops_at_once(tmp_path: Path):
     project = copy_project(tmp_path / "project")
     args = (project / "sparse" / "0", project / "images")
     out = tmp_path / "out"
-    first = Watched(*args, "-o", out, "--iters", "300", *FAST)  # ~15 s: still running when the others try
+    first = Watched(*args, "-o", out, "--iters", "100", *FAST)  # ~10 s: still running when the others try
     first.wait_for("workspace:")
     for extra in ([], ["--overwrite"], ["--resume"]):
         second = run_cli("refine", *args, "-o", out, "--iters", "5", *FAST, *extra, "-q")
