@@ -78,18 +78,20 @@ def main(only: str, work: Path | None, jobs: int) -> None:
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="colporf-quick-", dir=work) as tmp:
         def job(name: str) -> tuple[str, int, bool, float, str]:
-            first = AFTER.get(name)
-            if first in finished:  # it reads what a script of this run writes (listed before it)
-                finished[first].wait()
-                if first not in passed:
-                    finished[name].set()
-                    return name, -1, False, 0.0, f"not run: {first} failed"
-            result = run_one(name, tmp, env)
-            if result[2]:
-                passed.add(name)
-            finished[name].set()
-            click.echo(f"{name:16s} exit {result[1]}  {'ok' if result[2] else 'FAILED'}  {result[3]:6.1f} s", err=True)
-            return result
+            try:
+                first = AFTER.get(name)
+                if first in finished:  # it reads what a script of this run writes (listed before it)
+                    finished[first].wait()
+                    if first not in passed:
+                        return name, -1, False, 0.0, f"not run: {first} failed"
+                result = run_one(name, tmp, env)
+                if result[2]:
+                    passed.add(name)
+                click.echo(f"{name:16s} exit {result[1]}  {'ok' if result[2] else 'FAILED'}  {result[3]:6.1f} s",
+                           err=True)
+                return result
+            finally:
+                finished[name].set()  # whatever happened: what waits on it goes on
 
         with ThreadPoolExecutor(jobs) as pool:
             rows = list(pool.map(job, chosen))
