@@ -28,6 +28,7 @@ perturbed like the end-to-end test's (1 deg / 1 %).
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import hashlib
 import importlib.util
@@ -105,8 +106,9 @@ def cached(build: Callable[..., Path]) -> Callable[..., Path]:
     """``build(root, **options)`` made once and copied to ``root`` after that. An entry's name holds
     a hash of what the derivation reads that can change (this file, examples/make_scene.py,
     colporf's perturbation and its settings, the libraries' versions) and one of the options; a
-    build lands whole (written beside the cache, then renamed), so two workers that build it at
-    once both end with one complete copy, and it replaces the entries of older sources."""
+    build lands whole (written beside the cache, then renamed) and under a lock, so a second
+    worker that needs it meanwhile waits for it instead of building it again (with three workers
+    the rig was built twice at once: 77 s and 151 s); it replaces the entries of older sources."""
     signature = inspect.signature(build)
 
     @functools.wraps(build)
@@ -122,20 +124,19 @@ def cached(build: Callable[..., Path]) -> Callable[..., Path]:
         version = sources.hexdigest()[:12]
         chosen = hashlib.sha256(repr(sorted(options.items())).encode()).hexdigest()[:8]
         entry = CACHE / f"{build.__name__}-{version}-{chosen}"
-        if not entry.is_dir():
-            CACHE.mkdir(parents=True, exist_ok=True)
-            scratch = Path(tempfile.mkdtemp(prefix=f".{entry.name}-", dir=CACHE))
-            try:
-                build(scratch / "scene", **options)
-                os.rename(scratch / "scene", entry)
-            except OSError:
-                if not entry.is_dir():  # not another worker's build landing first
-                    raise
-            finally:
-                shutil.rmtree(scratch, ignore_errors=True)
-            for stale in CACHE.glob(f"{build.__name__}-*"):  # built from other sources
-                if stale.name.split("-")[1] != version:
-                    shutil.rmtree(stale, ignore_errors=True)
+        CACHE.mkdir(parents=True, exist_ok=True)
+        with open(CACHE / f".{entry.name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # a second worker waits for the first one's build
+            if not entry.is_dir():
+                scratch = Path(tempfile.mkdtemp(prefix=f".{entry.name}-", dir=CACHE))
+                try:
+                    build(scratch / "scene", **options)
+                    os.rename(scratch / "scene", entry)
+                finally:
+                    shutil.rmtree(scratch, ignore_errors=True)
+                for stale in CACHE.glob(f"{build.__name__}-*"):  # built from other sources
+                    if stale.name.split("-")[1] != version:
+                        shutil.rmtree(stale, ignore_errors=True)
         shutil.copytree(entry, root)
         return root
     return wrapper
