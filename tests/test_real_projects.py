@@ -306,6 +306,7 @@ def test_a_cached_derivation_is_built_once_per_source_and_option(tmp_path: Path,
     build(tmp_path / "c", size=2)
     assert calls == [1, 2]
     assert [(tmp_path / k / "data").read_text() for k in "abc"] == ["x", "x", "xx"]
+
     def entries() -> list[str]:  # folders: the lock files stay
         return sorted(p.name for p in (tmp_path / "cache").iterdir() if p.is_dir())
 
@@ -313,4 +314,3 @@ def test_a_cached_derivation_is_built_once_per_source_and_option(tmp_path: Path,
     monkeypatch.setattr(variants, "PERTURB_SEED", variants.PERTURB_SEED + 1)  # other sources
     build(tmp_path / "d")
     assert calls == [1, 2, 1] and len(entries()) == 1  # both old options' entries gone
-
