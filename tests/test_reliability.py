@@ -34,9 +34,9 @@ COLPORF = Path(sys.executable).with_name("colporf")
 # stops and resumes, not accuracy: the workspace's own matches, no keypoint adjustment (its own stop
 # is tested below, with it on). FULL_FIELD keeps the default field, for the full-disk tests, whose
 # disk sizes are set by its checkpoint (114 MB); the others add the cheapest joint stage (conftest).
-FULL_FIELD = ["--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false",
-              "--set", "render.rays=256"]
-FAST = [*FULL_FIELD, *TINY_JOINT_ARGS]
+NO_FEATURES = ["--device", "cpu", "--set", "features.densify=false", "--set", "keypoints.adjust=false"]
+FULL_FIELD = [*NO_FEATURES, "--set", "render.rays=256"]
+FAST = [*NO_FEATURES, *TINY_JOINT_ARGS]
 
 
 def fast_conf(iters: int = 40) -> RefineConfig:
