@@ -50,13 +50,16 @@ def start_params(cam: pycolmap.Camera, model: str) -> list[float]:
             "OPENCV": [f, f, cx, cy, k, 0.0, 0.0, 0.0]}[model]
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, focal: bool = True, pp: bool = True,
-                  extra: bool = True) -> pycolmap.Reconstruction:
-    """A Cauchy-loss BA of a copy of ``rec`` (the feature stage's loss), poses, points and what is freed."""
+def bundle_adjust(rec: pycolmap.Reconstruction, focal: bool = True, pp: bool = True, extra: bool = True,
+                  loss: str = "CAUCHY", threads: int = -1) -> pycolmap.Reconstruction:
+    """A BA of a copy of ``rec`` to convergence: poses, points and what is freed; Cauchy loss (the
+    feature stage's) unless ``loss`` names another pycolmap.LossFunctionType (TRIVIAL: squared)."""
     out = pycolmap.Reconstruction(rec)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length, opts.refine_principal_point, opts.refine_extra_params = focal, pp, extra
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss)
+    opts.ceres.solver_options.max_num_iterations = 1000  # converged, not cut at COLMAP's 100
+    opts.ceres.solver_options.num_threads = threads
     opts.print_summary = False
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in out.reg_image_ids():

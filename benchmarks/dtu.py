@@ -1,11 +1,14 @@
 #!/usr/bin/env python
 """DTU scan65 pose-accuracy benchmark (issue 3): COLMAP -> baselines -> colporf rows vs the calibration.
 
-    python benchmarks/dtu.py --short            # rows U, P4, P1 at the default budget, < 15 min on 2 CPU cores
+    python benchmarks/dtu.py --short            # rows U, K, P4, P1 at the default budget, < 15 min on 2 CPU cores
+    python benchmarks/dtu.py --rows U,K         # the opponent's table (below) at 800x600
+    python benchmarks/dtu.py --full --rows U,K  # the same at the paper's resolution, 1600x1200 (../shared/data/dtu_scan65_full)
     python benchmarks/dtu.py --quick --work /tmp/dq   # the same rows on a stand-in, 20 iterations (seconds)
     python benchmarks/dtu.py --rows U,P1,P2,P3,P4,P4F,L4,L4F --iters 1000 --threads 2
 
-Rows: U is the user's command (colporf defaults from the SfM model). P1-P4 are the paper's ablation
+Rows: U is the user's command (colporf defaults from the SfM model); K the same with the GT PINHOLE put into
+the model and kept (``--refine-intrinsics none``, the paper's protocol). P1-P4 are the paper's ablation
 under its conditions (GT PINHOLE put into the model, intrinsics fixed, joint optimisation only, no
 feature stage); P4F and L4F add colporf's feature stage (denser SIFT + BA) to P4 and to L4 (P4 from
 the noisy linear-init cameras).
@@ -23,6 +26,11 @@ Protocol P rows put the GT PINHOLE into the model; the database keypoints stay r
 SIMPLE_RADIAL k is small here). Error-vs-iteration curves and the time to 0.2 deg use the poses colporf
 logs every ``log_every`` iterations (benchmarks/trajectory.py), scored like ``colporf.evaluate``; the
 first point is the start of the joint optimisation, after the feature stage.
+
+The opponent (issue 35): one pycolmap bundle adjustment of the SfM model on its own tracks, run to
+convergence, intrinsics freed: with the SfM's own camera and squared or Cauchy loss, and with the camera
+turned into PINHOLE (fx, fy apart); with the GT intrinsics given and kept: squared and Cauchy. The closing
+table puts colporf's U against the best freed BA and its K against the best given BA (the ratio: < 1 wins).
 """
 
 from __future__ import annotations
@@ -46,10 +54,12 @@ from colporf import ColporfError
 from colporf.colmap_io import read_model
 from colporf.evaluate import evaluate
 from colporf.writer import triangulate, updated_model
+from camera_models import bundle_adjust, start_params, with_model
 from trajectory import refine_logged, time_to
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65"  # ../shared beside the repo
+FULL = DATA.with_name("dtu_scan65_full")  # 1600x1200, the paper's resolution
 COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
 Cameras = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # name -> (K npz convention, R, t)
 
@@ -67,6 +77,7 @@ class Row:
 
 ROWS = {
     "U": Row("sfm", "porf", "default", True, True, "U: colporf defaults, SfM intrinsics refined"),
+    "K": Row("sfm_gtK", "porf", "none", True, True, "K: colporf defaults, GT intrinsics given"),
     "P1": Row("sfm_gtK", "per-frame", "none", False, False, "P1: GT K, per-frame, no epipolar"),
     "P2": Row("sfm_gtK", "porf", "none", False, False, "P2: GT K, PoRF, no epipolar"),
     "P3": Row("sfm_gtK", "per-frame", "none", True, False, "P3: GT K, per-frame + epipolar"),
@@ -76,7 +87,7 @@ ROWS = {
     "L4F": Row("linear_gtK", "porf", "none", True, True, "L4F: GT K, feature stage + P4, linear init"),
 }
 ABLATION = ("P1", "P2", "P3", "P4")
-QUICK_ROWS = ("U", "P4", "P1")
+QUICK_ROWS = ("U", "K", "P4", "P1")
 SHORT_ITERS = 500  # the default budget; 3 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U): ~8 min
 QUICK_ITERS = 20
 
@@ -226,13 +237,17 @@ def with_camera(rec: pycolmap.Reconstruction, cam: pycolmap.Camera) -> pycolmap.
     return out
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, refine_intrinsics: bool) -> pycolmap.Reconstruction:
-    """pycolmap's global BA (poses + points; focal, pp and distortion too if asked) on a copy."""
-    out, o = pycolmap.Reconstruction(rec), pycolmap.BundleAdjustmentOptions()
-    o.refine_focal_length = o.refine_principal_point = o.refine_extra_params = refine_intrinsics
-    o.print_summary, o.ceres.solver_options.num_threads = False, 1
-    pycolmap.bundle_adjustment(out, o)
-    return out
+def opponent(sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera) -> dict[str, tuple[str, pycolmap.Reconstruction]]:
+    """The plain BAs a user can run in seconds: name -> ("freed" or "given", the adjusted model)."""
+    cam = sfm.cameras[next(iter(sfm.cameras))]
+    pinhole_start = with_model(sfm, "PINHOLE", start_params(cam, "PINHOLE"))
+    given = with_camera(sfm, gt_cam)
+    return {"BA L2, SfM camera": ("freed", bundle_adjust(sfm, loss="TRIVIAL", threads=1)),
+            "BA Cauchy, SfM camera": ("freed", bundle_adjust(sfm, threads=1)),
+            "BA L2, PINHOLE fx fy": ("freed", bundle_adjust(pinhole_start, loss="TRIVIAL", threads=1)),
+            "BA Cauchy, PINHOLE fx fy": ("freed", bundle_adjust(pinhole_start, threads=1)),
+            "BA L2, GT K kept": ("given", bundle_adjust(given, False, False, False, loss="TRIVIAL", threads=1)),
+            "BA Cauchy, GT K kept": ("given", bundle_adjust(given, False, False, False, threads=1))}
 
 
 def matches_by_name(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
@@ -348,6 +363,18 @@ def make_starts(work: Path, data: Path, sfm: pycolmap.Reconstruction, gt_cam: py
     return starts
 
 
+def against_the_opponent(base: dict, records: dict[str, dict]) -> list[dict]:
+    """colporf's U against the best freed plain BA, its K against the best given one (where they ran)."""
+    out = []
+    for row, kind in (("U", "freed"), ("K", "given")):
+        if row in records:
+            which = min((k for k, b in base.items() if b["kind"] == kind), key=lambda k: base[k]["rotation_deg"])
+            best, ours = base[which]["rotation_deg"], records[row]["rotation_deg"]["mean"]
+            out.append({"intrinsics": kind, "start": base["SfM"]["rotation_deg"], "best_ba": best, "which": which,
+                        "colporf": ours, "ratio": ours / best})
+    return out
+
+
 def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
     """Mean rotation error vs iteration per colporf row (ablation rows solid), baselines as lines."""
     import matplotlib
@@ -362,7 +389,7 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
                     "-" if r["row"] in ABLATION else "--", label=label)
         else:
             ax.plot([r["iters"]], [r["rotation_deg"]["mean"]], "o", label=label + " final only")
-    for key, colour in (("SfM", "black"), ("BA (intrinsics refined)", "tab:brown"), ("BA (GT intrinsics fixed)", "grey")):
+    for key, colour in (("SfM", "black"), ("BA Cauchy, SfM camera", "tab:brown"), ("BA Cauchy, GT K kept", "grey")):
         ax.axhline(base[key]["rotation_deg"], color=colour, ls=":", label=f"{key} ({base[key]['rotation_deg']:.3f})")
     ax.set(xlabel="iteration", ylabel="mean rotation error vs calibration (deg)")
     ax.set_title(title, fontsize=9)
@@ -373,7 +400,9 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
 
 
 @click.command()
-@click.option("--work", type=click.Path(path_type=Path), default=Path("/tmp/colporf-dtu65"), show_default=True)
+@click.option("--work", type=click.Path(path_type=Path), help="Scratch folder (default /tmp/colporf-dtu65, with --full "
+              "/tmp/colporf-dtu65-full).")
+@click.option("--full", is_flag=True, help=f"The 1600x1200 images ({FULL}) instead of the 800x600 ones.")
 @click.option("--rows", "rows_arg", help=f"Comma list of {','.join(ROWS)}, or 'none' (baselines only). "
               f"Default: all; --short, --quick: {','.join(QUICK_ROWS)}.")
 @click.option("--iters", type=click.IntRange(min=1),
@@ -385,8 +414,8 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
 @click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations, on the stand-in.")
 @click.option("--rerun", is_flag=True, help="Ignore cached colporf runs.")
 @click.option("--json-out", type=click.Path(path_type=Path), help="Also write the results here.")
-def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threads: int, short: bool, quick: bool,
-         rerun: bool, json_out: Path | None) -> None:
+def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None, device: str, threads: int, short: bool,
+         quick: bool, rerun: bool, json_out: Path | None) -> None:
     """DTU scan65: COLMAP, BA baselines and colporf rows against the calibration (mean errors)."""
     import torch
     from colporf.cli import setup_logging
@@ -400,7 +429,12 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
     if bad := [k for k in keys if k not in ROWS]:
         raise click.BadParameter(f"unknown rows {bad}; choose from {list(ROWS)}", param_hint="--rows")
     iters = iters or (QUICK_ITERS if quick else SHORT_ITERS if short else None)  # None: colporf's default
-    data = write_standin(work / "standin") if quick else DATA
+    if quick and full:
+        raise click.UsageError("--quick runs on the stand-in; leave out --full")
+    work = work or Path("/tmp/colporf-dtu65-full" if full else "/tmp/colporf-dtu65")
+    data = write_standin(work / "standin") if quick else FULL if full else DATA
+    # the calibration at the images' own size: the 800x600 copy has its own file, the full-size one the original
+    calibration, linear_half = ("cameras.npz", False) if full else ("cameras_800x600.npz", True)
     budget = "colporf's default budget" if iters is None else f"{iters} iterations each"
     mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode: rows {','.join(keys) or 'none'} at {budget}"
     click.echo(f"== {mode} (default on {device}: {joint_budget(confs['default'](), pick_device(device).type)} iterations after the"
@@ -409,8 +443,7 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
     t0 = time.perf_counter()
     sfm_timing = build_sfm(work, data / "images")
     click.echo(f"SfM: {time.perf_counter() - t0:.1f} s this run; build timings {sfm_timing}")
-    sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(data / "cameras_800x600.npz", half=False,
-                                                                 names=image_names(data))
+    sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(data / calibration, half=False, names=image_names(data))
     gt_rec = build_gt(work, gt_cal, image_size(data))
     gt_cam = next(iter(gt_rec.cameras.values()))
     t1 = time.perf_counter()
@@ -420,18 +453,18 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
                f"npz pp, {check['median_px_shift_0.5']:.4f} px with +0.5 px, best {check['median_px_best']:.4f} px "
                f"at (dx, dy) = {check['best_shift_px']}, quadratic-fit minimum {np.round(check['fit_min_shift_px'], 2)}")
 
-    starts = make_starts(work, data, sfm, gt_cam, load_cameras(data / "cameras_linear_init.npz", half=True,
+    starts = make_starts(work, data, sfm, gt_cam, load_cameras(data / "cameras_linear_init.npz", half=linear_half,
                                                                 names=image_names(data)))
-    makers = {"SfM": lambda: sfm, "BA (intrinsics refined)": lambda: bundle_adjust(sfm, True),
-              "BA (GT intrinsics fixed)": lambda: bundle_adjust(with_camera(sfm, gt_cam), False),
-              "linear init": lambda: read_model(starts["linear_gtK"][0])}
+    t1 = time.perf_counter()
+    plain = opponent(sfm, gt_cam)
+    ba_wall = (time.perf_counter() - t1) / len(plain)
+    models = {"SfM": ("start", sfm, 0.0), **{k: (kind, rec, ba_wall) for k, (kind, rec) in plain.items()},
+              "linear init": ("start", read_model(starts["linear_gtK"][0]), 0.0)}
     base, table = {}, []
-    for name, make in makers.items():
-        t1 = time.perf_counter()
-        rec = make()
+    for name, (kind, rec, wall) in models.items():
         res = evaluate(rec, gt_rec)
-        base[name] = {"rotation_deg": res["rotation_deg"]["mean"], "centre_mm": res["centre"]["mean"],
-                      "wall_s": time.perf_counter() - t1, "iters": None, "num_images": res["num_images"],
+        base[name] = {"rotation_deg": res["rotation_deg"]["mean"], "centre_mm": res["centre"]["mean"], "kind": kind,
+                      "wall_s": wall, "iters": None, "num_images": res["num_images"],
                       "cameras": {str(k): [c.model_name, list(map(float, c.params))] for k, c in rec.cameras.items()}}
         table.append({"row": name, **{k: base[name][k] for k in ("rotation_deg", "centre_mm", "wall_s", "iters")}})
 
@@ -451,14 +484,22 @@ def main(work: Path, rows_arg: str | None, iters: int | None, device: str, threa
                        f"{r['rotation_deg']['mean']:.4f} deg (they agree unless the gate refused the joint stage);"
                        f" {r['per_iteration_ms']:.0f} ms/iter")
 
-    click.echo(f"\n{'stand-in' if quick else 'DTU scan65'}, {sfm.num_reg_images()}/{len(gt_cal)} images registered;"
-               f" {mode}")
+    size = "x".join(map(str, image_size(data)))
+    click.echo(f"\n{'stand-in' if quick else 'DTU scan65'} at {size}, {sfm.num_reg_images()}/{len(gt_cal)} images "
+               f"registered; {mode}")
     click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s} {'to 0.2 deg s':>12s}")
     for t in table:
         to = t.get("to_0.2_s")
         click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['centre_mm']:10.4f} {t['wall_s']:8.1f} "
                    f"{t['iters'] or '-':>6} {'-' if to is None else f'{to:.1f}':>12s}")
-    out = {"mode": mode, "quick": quick, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
+    duel = against_the_opponent(base, {r["row"]: r for r in records})
+    if duel:
+        click.echo("\nagainst the opponent (mean rotation error, deg; ratio < 1: colporf wins)")
+        click.echo("| intrinsics | SfM start | best plain BA (which) | colporf | colporf / best plain BA |\n|---|---|---|---|---|")
+        for d in duel:
+            click.echo(f"| {d['intrinsics']} | {d['start']:.4f} | {d['best_ba']:.4f} ({d['which']}) | {d['colporf']:.4f} "
+                       f"| {d['ratio']:.3f} |")
+    out = {"mode": mode, "quick": quick, "full": full, "image_size": size, "against_the_opponent": duel, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
            "sfm_timing_s": sfm_timing, "sfm_registered": sfm.num_reg_images(), "sampson_check": check,
            "table": table, "baselines": base, "rows": records, "total_wall_s": time.perf_counter() - t0}
     for p in [work / "results.json"] + ([json_out] if json_out else []):

@@ -31,7 +31,7 @@ HERE = Path(__file__).resolve().parent
 # script -> (arguments, with {work} for the scratch folder; text its output must hold), the longest first
 QUICK: dict[str, tuple[list[str], str]] = {
     "rig.py": (["--quick", "--work", "{work}"], "| 3 | rig |"),
-    "dtu.py": (["--quick", "--work", "{work}/dtu", "--threads", "2"], "wrote"),
+    "dtu.py": (["--quick", "--work", "{work}/dtu", "--threads", "2"], "colporf / best plain BA"),
     "speed.py": (["--quick"], "ms/iter"),
     "curves.py": (["--quick", "--work", "{work}/curves"], "gate right in"),
     "mesh_dtu.py": (["{work}/dtu/runs/U_it20", "--masks", "{work}/dtu/standin/mask", "--resolution", "64"],

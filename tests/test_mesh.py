@@ -1,7 +1,7 @@
 """`colporf mesh`: the refined field's surface against the bundled scene's exact geometry, the
 files it writes, and its errors.
 
-Geometry: the mesh of a 500-iteration joint stage run on the default refine's output
+Geometry: the mesh of a 500-iteration joint stage run (256 rays an iteration) on the default refine's output
 (``--no-feature-stage``, seed 0; by default the joint stage, which trains the field, does not run
 on CPU: conftest's ``default_refine`` has no field, and `colporf mesh` of it says to rerun with
 --iters) is put into the ground-truth frame by a Sim(3) (Umeyama) from the refined cameras' centres
@@ -39,10 +39,12 @@ SAMPLES = 200_000
 # Measured in three runs of this budget (the default refine with 500 iterations, the default before
 # 2026-12-19; mesh at resolution 256) with the code of 2026-12-15: mesh->gt 0.057-0.062, gt->mesh 0.073,
 # mean 0.065-0.067 of the radius; with the code of 2026-12-19, one run: 0.071, 0.086, mean 0.078; the
-# joint stage alone on the default refine's output (this fixture), one run: 0.067, 0.094, mean 0.081. The
-# issue's target is 0.01: the default field is still a soft shell around the objects after 500 iterations
-# (NeuS sharpness s ~ 18). The bound is the measured value with a margin, so a regression shows.
-CHAMFER_BOUND = 0.09
+# joint stage alone on the default refine's output (this fixture), one run: 0.067, 0.094, mean 0.081; on
+# 2026-12-22, one run each: 512 rays 0.057, 0.079, mean 0.068; 256 rays (this fixture, half the time)
+# 0.043, 0.066, mean 0.055; 128 rays 0.086, 0.138, mean 0.112 (too few). The issue's target is 0.01: the
+# default field is still a soft shell around the objects after 500 iterations (NeuS sharpness s ~ 18).
+# The bound is the measured value with a margin, so a regression shows (0.09 before 2026-12-22).
+CHAMFER_BOUND = 0.08
 
 
 def make_scene():
@@ -87,15 +89,15 @@ def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng: np.random.
 
 @pytest.fixture(scope="module")
 def meshed(default_refine: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """`colporf mesh` (default resolution) on 500 joint iterations from the default refine's output."""
+    """`colporf mesh` (default resolution) on 500 joint iterations of 256 rays from the default refine's output."""
     assert default_refine["result"].exit_code == 0, default_refine["result"].stderr
     no_field = run_cli("mesh", default_refine["out"], "-q")  # the CPU default trains no field: the error says so
     assert no_field.exit_code == 1 and "rerun that refine with --iters 500" in no_field.stderr
     project, out = default_refine["project"], tmp_path_factory.mktemp("mesh") / "out"
     # the joint stage alone (the CPU default with --no-feature-stage: 500 iterations) from the refined
-    # cameras, so the feature stage does not run a second time
+    # cameras, so the feature stage does not run a second time; 256 rays (the default's half: as good here)
     trained = run_cli("refine", default_refine["out"], project / "images", "--database", project / "database.db",
-                      "-o", out, "--no-feature-stage", "--device", "cpu", "-q")
+                      "-o", out, "--no-feature-stage", "--device", "cpu", "--set", "render.rays=256", "-q")
     assert trained.exit_code == 0, trained.stderr
     assert (out / "field.pt").is_file()
     before = tree_hashes(out)
