@@ -12,7 +12,9 @@ import pytest
 from conftest import BUNDLED, run_cli
 
 ITERS = "300"
-RAYS = "256"  # half the default: the comparison, not the budget
+RAYS = "128"  # a quarter of the default: the comparison, not the budget. 2026-12-22, one run each (start
+# 0.9753 deg; per-frame without epipolar is refused by its gate at both, 0.9753): PoRF + epipolar 0.3933 at
+# 128 rays in 102 s, 0.4232 at 256 in 158 s
 
 
 @pytest.fixture(scope="module")
