@@ -26,9 +26,8 @@ import pycolmap
 
 from colporf.colmap_io import read_model
 from colporf.evaluate import evaluate
+from scenes import BUNDLED
 
-HERE = Path(__file__).resolve().parent
-BUNDLED = HERE.parent / "examples" / "scene"
 
 
 def with_model(rec: pycolmap.Reconstruction, model: str, params: list[float]) -> pycolmap.Reconstruction:

@@ -36,7 +36,7 @@ import pycolmap
 import colporf.refine as cref
 from colporf.config import apply_overrides, confs
 from colporf.features import FeatureResult
-from dtu import DATA as DTU_DATA
+from scenes import BUNDLED, DTU as DTU_DATA
 from trajectory import refine_logged
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +46,7 @@ DTU_WORK = Path("/tmp/colporf-dtu65")  # benchmarks/dtu.py's default --work
 def scene_paths(name: str, work: Path) -> tuple[Path, Path, Path, Path]:
     """(sparse, images, database, ground truth) of a benchmark scene."""
     if name == "bundled":
-        s = ROOT / "examples" / "scene"
+        s = BUNDLED
         return s / "sparse" / "0", s / "images", s / "database.db", s / "gt"
     if name == "plain":
         s = work / "plain_scene"

@@ -55,11 +55,9 @@ from colporf.colmap_io import read_model
 from colporf.evaluate import evaluate
 from colporf.writer import triangulate, updated_model
 from camera_models import bundle_adjust, start_params, with_model
+from scenes import BUNDLED, DTU, DTU_FULL, make_scene
 from trajectory import refine_logged, time_to
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65"  # ../shared beside the repo
-FULL = DATA.with_name("dtu_scan65_full")  # 1600x1200, the paper's resolution
 COLMAP_SHIFT = 0.5  # px: COLMAP image coordinates = npz (integer = pixel centre) coordinates + 0.5
 Cameras = dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # name -> (K npz convention, R, t)
 
@@ -138,11 +136,7 @@ def write_standin(dest: Path) -> Path:
     """The bundled scene in DTU's layout (see the module docstring); built once."""
     if (dest / "mask").is_dir():
         return dest
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
-    ms = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ms)
-    scene, tmp = ROOT / "examples" / "scene", dest.with_name(dest.name + ".tmp")
+    ms, scene, tmp = make_scene(), BUNDLED, dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images").mkdir(parents=True)
     (tmp / "mask").mkdir()
@@ -174,8 +168,10 @@ def write_standin(dest: Path) -> Path:
     return dest
 
 
-def build_sfm(work: Path, images: Path) -> dict:
-    """database.db + sparse/0 (the largest model), built once; returns the build timings."""
+def build_sfm(work: Path, images: Path, threads: int = 1) -> dict:
+    """database.db + sparse/0 (the largest model), built once; returns the build timings. SIFT and
+    matching on ``threads`` threads (the same features and matches), the mapper on one (its result
+    depends on the order)."""
     sparse, db, timing = work / "sparse" / "0", work / "database.db", work / "sfm_timing.json"
     if (sparse / "images.bin").is_file():
         return json.loads(timing.read_text()) if timing.is_file() else {}
@@ -186,12 +182,12 @@ def build_sfm(work: Path, images: Path) -> dict:
     t0, t = time.perf_counter(), {}
     reader, extract = pycolmap.ImageReaderOptions(), pycolmap.FeatureExtractionOptions()
     reader.camera_model = "SIMPLE_RADIAL"
-    extract.num_threads, extract.use_gpu = 1, False
+    extract.num_threads, extract.use_gpu = threads, False
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extract, device=pycolmap.Device.cpu)
     t["extract_s"] = time.perf_counter() - t0
     match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
-    match.num_threads, match.use_gpu = 1, False
+    match.num_threads, match.use_gpu = threads, False
     verify.ransac.random_seed = 0
     pycolmap.match_exhaustive(db, matching_options=match, verification_options=verify, device=pycolmap.Device.cpu)
     t["match_s"] = time.perf_counter() - t0 - t["extract_s"]
@@ -402,14 +398,15 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
 @click.command()
 @click.option("--work", type=click.Path(path_type=Path), help="Scratch folder (default /tmp/colporf-dtu65, with --full "
               "/tmp/colporf-dtu65-full).")
-@click.option("--full", is_flag=True, help=f"The 1600x1200 images ({FULL}) instead of the 800x600 ones.")
+@click.option("--full", is_flag=True, help=f"The 1600x1200 images ({DTU_FULL}) instead of the 800x600 ones.")
 @click.option("--rows", "rows_arg", help=f"Comma list of {','.join(ROWS)}, or 'none' (baselines only). "
               f"Default: all; --short, --quick: {','.join(QUICK_ROWS)}.")
 @click.option("--iters", type=click.IntRange(min=1),
               help=f"Iterations per row (default: colporf's; --short: {SHORT_ITERS}; --quick: {QUICK_ITERS}).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
-              help="torch CPU threads; more threads than free cores makes colporf ~10x slower.")
+              help="torch CPU threads (and the SfM's SIFT and matching); more threads than free cores makes "
+              "colporf ~10x slower.")
 @click.option("--short", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {SHORT_ITERS} iterations.")
 @click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations, on the stand-in.")
 @click.option("--rerun", is_flag=True, help="Ignore cached colporf runs.")
@@ -432,7 +429,7 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     if quick and full:
         raise click.UsageError("--quick runs on the stand-in; leave out --full")
     work = work or Path("/tmp/colporf-dtu65-full" if full else "/tmp/colporf-dtu65")
-    data = write_standin(work / "standin") if quick else FULL if full else DATA
+    data = write_standin(work / "standin") if quick else DTU_FULL if full else DTU
     # the calibration at the images' own size: the 800x600 copy has its own file, the full-size one the original
     calibration, linear_half = ("cameras.npz", False) if full else ("cameras_800x600.npz", True)
     budget = "colporf's default budget" if iters is None else f"{iters} iterations each"
@@ -441,7 +438,7 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
                f" feature stage; short budgets are not converged)")
 
     t0 = time.perf_counter()
-    sfm_timing = build_sfm(work, data / "images")
+    sfm_timing = build_sfm(work, data / "images", threads)
     click.echo(f"SfM: {time.perf_counter() - t0:.1f} s this run; build timings {sfm_timing}")
     sfm, gt_cal = read_model(work / "sparse" / "0"), load_cameras(data / calibration, half=False, names=image_names(data))
     gt_rec = build_gt(work, gt_cal, image_size(data))

@@ -21,10 +21,10 @@ from pathlib import Path
 import click
 import numpy as np
 import pycolmap
+from scenes import BUNDLED, REAL
 from timing import timed
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL = ROOT.parent / "shared" / "data" / "real"
 sys.path.insert(0, str(ROOT / "tests"))
 from test_export import check_neus, check_transforms  # noqa: E402  (the tests' own readers)
 
@@ -45,7 +45,7 @@ def main(captures: str, model_root: Path | None, out: Path, quick: bool) -> None
     colporf = str(Path(sys.executable).with_name("colporf"))
     rows = []
     for name in ["bundled"] if quick else captures.split(","):
-        project = ROOT / "examples" / "scene" if name == "bundled" else REAL / name
+        project = BUNDLED if name == "bundled" else REAL / name
         model = model_root / name if model_root else project / "sparse" / "0"
         images = project / "images"
         rec = pycolmap.Reconstruction(str(model))

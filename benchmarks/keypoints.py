@@ -42,8 +42,8 @@ from colporf.evidence import evidence, heldout_distances
 from colporf.featuremetric import featuremetric_ba, intrinsics_blocks
 from colporf.workspace import build_workspace, to_user_names
 from curves import DTU_WORK, scene_paths
+from scenes import REAL
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 
 def paths(name: str, work: Path) -> tuple[Path, Path, Path, Path | None]:

@@ -23,8 +23,9 @@ import open3d as o3d
 import pycolmap
 
 from colporf.mesh import MESH_FILE, project, rasterise, write_mesh
+from scenes import DTU
 
-MASKS = Path(__file__).resolve().parents[2] / "shared" / "data" / "dtu_scan65" / "mask"
+MASKS = DTU / "mask"
 
 
 @click.command()

@@ -11,18 +11,14 @@ Writes OUT/{images, gt, sparse/0, database.db} like examples/scene.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import click
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
-ms = importlib.util.module_from_spec(spec)
-sys.modules["make_scene"] = ms  # the render pool pickles its functions by module name
-spec.loader.exec_module(ms)
+from scenes import make_scene
+
+ms = make_scene()
 
 RODS = [((-0.55, -0.45), 0.025, 0.9), ((0.65, 0.05), 0.02, 0.7), ((-0.1, 0.7), 0.03, 0.8)]  # xy, radius, height
 _trace_objects = ms.trace

@@ -46,8 +46,8 @@ QUICK: dict[str, tuple[list[str], str]] = {
 AFTER = {"mesh_dtu.py": "dtu.py"}  # script -> the script whose output it reads
 SUITE = {"keypoints.py": "tests/test_keypoints.py", "real.py": "tests/test_real_projects.py",
          "room.py": "tests/test_real_projects.py"}
-LIBRARIES = {"trajectory.py": "dtu.py, curves.py", "timing.py": "export.py, scale.py, real.py",
-             "quick.py": "this runner"}
+LIBRARIES = {"trajectory.py": "dtu.py, curves.py, speed.py", "timing.py": "export.py, scale.py, real.py, rig.py",
+             "scenes.py": "the scripts that read a scene or capture", "quick.py": "this runner"}
 
 
 def run_one(name: str, tmp: str, env: dict[str, str]) -> tuple[str, int, bool, float, str]:

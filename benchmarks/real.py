@@ -41,6 +41,7 @@ from pathlib import Path
 
 import click
 import numpy as np
+from scenes import BUNDLED, REAL
 from timing import timed
 
 import colporf  # noqa: F401  (system zlib before pycolmap)
@@ -52,8 +53,6 @@ from colporf.workspace import HeldOutPair
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from variants import one_camera, read_db, upscaled  # noqa: E402
-REAL = ROOT.parent / "shared" / "data" / "real"
-BUNDLED = ROOT / "examples" / "scene"
 CAPTURES = {  # name -> (model, images, database), relative to REAL (or absolute)
     "tank": ("tank/sparse/0", "tank/images", "tank/database_asbuilt.db"),  # ids differ from the model's
     "tank-matched": ("tank/sparse/0", "tank/images", "tank/database.db"),

@@ -55,7 +55,8 @@ from colporf.evidence import HELDOUT_CAP, heldout_distances
 from colporf.geometry import sampson_sq, skew, so3_exp
 from colporf.workspace import HeldOutPair, Workspace, build_workspace, with_user_heldout_pairs
 from colporf.writer import triangulate
-from real import BUNDLED, REAL, project
+from real import project
+from scenes import BUNDLED, REAL
 
 BUNDLED_PROJECT = BUNDLED / "sparse" / "0", BUNDLED / "images", BUNDLED / "database.db"
 COLUMNS = ("readjusted", "readjusted_all", "fitted", "fitted_cameras", "fitted_others", "fitted_others_cameras")

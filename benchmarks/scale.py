@@ -25,23 +25,21 @@ Rows (each `colporf refine` is its own process; peak RSS of that process from wa
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import multiprocessing
 import shutil
 import sys
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import click
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("make_scene", ROOT / "examples" / "make_scene.py")
-ms = importlib.util.module_from_spec(spec)
-sys.modules["make_scene"] = ms  # the render pool pickles its functions by module name
-spec.loader.exec_module(ms)
+from scenes import make_scene
+
+ms = make_scene()
 
 import colporf  # noqa: E402,F401  (system zlib before pycolmap)
 import pycolmap  # noqa: E402
@@ -213,24 +211,22 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if feature_stage:
-        print("\n| size | images | layout | verified pairs | feature stage s | s per pair | peak RSS GiB |")
-        print("|---|---|---|---|---|---|---|")
-        for r in rows:
-            if r["exit"] == 0:
-                print(f"| {r['size']} | {r['images']} | {r['layout']} | {r['pairs']} | {r['feature_stage_s']:.1f} | "
-                      f"{r['feature_stage_s'] / r['pairs']:.3f} | {r['peak_rss_gib']:.2f} |")
-            else:
-                print(f"| {r['size']} | {r['images']} | {r['layout']} | failed: {r['error']} | | | |")
+        print_table(rows, ["verified pairs", "feature stage s", "s per pair", "peak RSS GiB"],
+                    lambda r: [r["pairs"], f"{r['feature_stage_s']:.1f}", f"{r['feature_stage_s'] / r['pairs']:.3f}",
+                               f"{r['peak_rss_gib']:.2f}"])
         return
-    print("\n| size | images | layout | peak RSS GiB | target GiB | joint ms/iter | load s | wall s |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        if r["exit"] == 0:
-            print(f"| {r['size']} | {r['images']} | {r['layout']} | {r['peak_rss_gib']:.2f} | {r['target_gib']:.2f} | "
-                  f"{r['ms_per_iter']:.0f} | {r['check_and_load_s']:.1f} | {r['wall_s']:.0f} |")
-        else:
-            print(f"| {r['size']} | {r['images']} | {r['layout']} | failed: {r['error']} | | | | |")
+    print_table(rows, ["peak RSS GiB", "target GiB", "joint ms/iter", "load s", "wall s"],
+                lambda r: [f"{r['peak_rss_gib']:.2f}", f"{r['target_gib']:.2f}", f"{r['ms_per_iter']:.0f}",
+                           f"{r['check_and_load_s']:.1f}", f"{r['wall_s']:.0f}"])
 
+
+def print_table(rows: list[dict], columns: list[str], cells: Callable[[dict], list]) -> None:
+    """A Markdown table: size, images, layout, then ``columns`` (``cells(row)``), or the error of a failed run."""
+    print(f"\n| size | images | layout | {' | '.join(columns)} |")
+    print("|---" * (3 + len(columns)) + "|")
+    for r in rows:
+        rest = cells(r) if r["exit"] == 0 else [f"failed: {r['error']}"] + [""] * (len(columns) - 1)
+        print(f"| {r['size']} | {r['images']} | {r['layout']} | {' | '.join(map(str, rest))} |")
 
 if __name__ == "__main__":
     main()

@@ -37,9 +37,9 @@ from colporf.config import RefineConfig, confs
 from colporf.evaluate import evaluate, perturb
 from colporf.model import PoRFModel
 from colporf.refine import load_scene, pick_device
+from scenes import BUNDLED
 from trajectory import refine_logged, time_to
 
-SCENE = Path(__file__).resolve().parents[1] / "examples" / "scene"
 PERTURB = (1.0, 0.01, 0)  # deg, fraction of the camera spread, seed: as tests/conftest.py
 
 
@@ -125,8 +125,8 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
     dev = pick_device(device)
     work = Path(tempfile.mkdtemp(prefix="colporf-speed-"))
     try:
-        rec = read_model(SCENE / "sparse" / "0")
-        scene = load_scene(rec, SCENE / "images", SCENE / "database.db", work / "ws", RefineConfig()).to(dev)
+        rec = read_model(BUNDLED / "sparse" / "0")
+        scene = load_scene(rec, BUNDLED / "images", BUNDLED / "database.db", work / "ws", RefineConfig()).to(dev)
         variants = field_variants()
         if quick:  # the code of every preset, not its cost: the paper preset's 512 rays take 7 s an iteration
             for conf in variants.values():
@@ -147,9 +147,9 @@ def main(iters: int, warmup: int, paper_iters: int, quick: bool, device: str, co
         if cost_only:
             return
         proj = work / "project"
-        shutil.copytree(SCENE, proj, ignore=shutil.ignore_patterns("gt"))
+        shutil.copytree(BUNDLED, proj, ignore=shutil.ignore_patterns("gt"))
         perturb(read_model(proj / "sparse" / "0"), *PERTURB).write_binary(str(proj / "sparse" / "0"))
-        gt = read_model(SCENE / "gt")
+        gt = read_model(BUNDLED / "gt")
         start = evaluate(read_model(proj / "sparse" / "0"), gt)["rotation_deg"]["mean"]
         runs = []
         conf = confs["default"]()

@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from test_reliability import Watched, colporf_lines  # noqa: E402
 
-from real import CAPTURES, REAL  # noqa: E402
+from real import CAPTURES  # noqa: E402
+from scenes import BUNDLED, REAL  # noqa: E402
 
 STAGES = [  # (stage, log line that opens it)
     ("SIFT extraction", "denser SIFT: up to"),
@@ -51,7 +52,7 @@ def main(capture: str, signals: str, stages: str, quick: bool) -> None:
     if capture:
         model, images, database = (REAL / p for p in CAPTURES[capture])
     else:
-        scene = ROOT / "examples" / "scene"
+        scene = BUNDLED
         model, images, database = scene / "sparse" / "0", scene / "images", scene / "database.db"
     rows = []
     with tempfile.TemporaryDirectory(prefix="colporf-stops-") as tmp:
