@@ -24,7 +24,7 @@ import click
 import numpy as np
 import pycolmap
 
-from colporf.colmap_io import read_model
+from colporf.colmap.colmap_io import read_model
 from colporf.evaluate import evaluate
 from scenes import BUNDLED
 

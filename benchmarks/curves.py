@@ -35,7 +35,7 @@ import pycolmap
 
 import colporf.refine as cref
 from colporf.config import apply_overrides, confs
-from colporf.features import FeatureResult
+from colporf.features.sift_ba import FeatureResult
 from scenes import BUNDLED, DTU as DTU_DATA
 from trajectory import refine_logged
 

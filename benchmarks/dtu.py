@@ -51,9 +51,9 @@ import numpy as np
 import pycolmap
 
 from colporf import ColporfError
-from colporf.colmap_io import read_model
+from colporf.colmap.colmap_io import read_model
+from colporf.colmap.writer import triangulate, updated_model
 from colporf.evaluate import evaluate
-from colporf.writer import triangulate, updated_model
 from camera_models import bundle_adjust, start_params, with_model
 from scenes import BUNDLED, DTU, DTU_FULL, make_scene
 from trajectory import refine_logged, time_to

@@ -10,7 +10,7 @@ Per scene it builds colporf's workspace (10 % of the verified pairs held out), r
 without keypoint adjustment (``tracks=dense``: denser SIFT + BA, the default; ``user``: the BA on the
 database's own tracks), then, per descriptor, keypoint adjustment and the BA again on the adjusted
 keypoints, from where the first pass ended (``colporf.refine.adjusted_features``), and, for the first
-descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.featuremetric``, judged by
+descriptor, the featuremetric BA of what the keypoint gate decided (``colporf.features.featuremetric``, judged by
 ``colporf.refine.keypoint_gate``) and the refit on all pairs of what the gates decided
 (``colporf.refine.refit_all_pairs``; the held-out pairs then have been fitted, so it has no held-out
 figure). Both candidates are scored whatever the gate decides: mean rotation error against the
@@ -35,12 +35,12 @@ import click
 import pycolmap
 
 import colporf.refine as cref
-from colporf.colmap_io import load_images, read_model
+from colporf.colmap.colmap_io import load_images, read_model
+from colporf.colmap.workspace import build_workspace, to_user_names
 from colporf.config import apply_overrides, confs
 from colporf.evaluate import evaluate
-from colporf.evidence import evidence, heldout_distances
-from colporf.featuremetric import featuremetric_ba, intrinsics_blocks
-from colporf.workspace import build_workspace, to_user_names
+from colporf.features.evidence import evidence, heldout_distances
+from colporf.features.featuremetric import featuremetric_ba, intrinsics_blocks
 from curves import DTU_WORK, scene_paths
 from scenes import REAL
 

@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 import pycolmap
 
-from colporf.mesh import MESH_FILE, project, rasterise, write_mesh
+from colporf.porf.mesh import MESH_FILE, project, rasterise, write_mesh
 from scenes import DTU
 
 MASKS = DTU / "mask"

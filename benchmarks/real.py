@@ -46,9 +46,9 @@ from timing import timed
 
 import colporf  # noqa: F401  (system zlib before pycolmap)
 import pycolmap
-from colporf.colmap_io import MIN_INLIERS, VERIFIED
-from colporf.evidence import heldout_distances
-from colporf.workspace import HeldOutPair
+from colporf.colmap.colmap_io import MIN_INLIERS, VERIFIED
+from colporf.colmap.workspace import HeldOutPair
+from colporf.features.evidence import heldout_distances
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -66,7 +66,7 @@ def without_pairs(model: Path, database: Path, share: float, dest: Path,
                   seed: int = 0) -> tuple[Path, list[HeldOutPair]]:
     """``dest``/database.db: a copy of ``database`` without a random ``share`` of the verified pairs
     between ``model``'s registered images (deleted with sqlite3: the user's schema stays as it was),
-    and those pairs' matches (model image ids) for :func:`colporf.evidence.heldout_distances`.
+    and those pairs' matches (model image ids) for :func:`colporf.features.evidence.heldout_distances`.
     colporf's own held-out pairs are a hash of the image names: this is another split."""
     rec = pycolmap.Reconstruction(model)
     by_name = {im.name: i for i, im in rec.images.items() if im.has_pose}

@@ -7,7 +7,7 @@ most captures at least 2 % below the input).
     python benchmarks/room.py --quick                # the bundled scene (the suite runs it)
 
 On colporf's own held-out pairs (the split `colporf refine` makes, ``RefineConfig.holdout``), the
-mean capped Sampson distance (px, :func:`colporf.evidence.heldout_distances`) of the matches under:
+mean capped Sampson distance (px, :func:`colporf.features.evidence.heldout_distances`) of the matches under:
 
 - **input**: the user's model. Its SfM fitted every pair, the held-out ones too.
 - **re-adjusted without them**: the input's points re-triangulated from the other pairs' matches and
@@ -48,13 +48,13 @@ import torch
 
 import colporf  # noqa: F401  (system zlib before pycolmap)
 import pycolmap
-from colporf.cameras import checked_unprojection
-from colporf.colmap_io import read_matches
+from colporf.colmap.cameras import checked_unprojection
+from colporf.colmap.colmap_io import read_matches
+from colporf.colmap.workspace import HeldOutPair, Workspace, build_workspace, with_user_heldout_pairs
+from colporf.colmap.writer import triangulate
 from colporf.config import RefineConfig
-from colporf.evidence import HELDOUT_CAP, heldout_distances
+from colporf.features.evidence import HELDOUT_CAP, heldout_distances
 from colporf.geometry import sampson_sq, skew, so3_exp
-from colporf.workspace import HeldOutPair, Workspace, build_workspace, with_user_heldout_pairs
-from colporf.writer import triangulate
 from real import project
 from scenes import BUNDLED, REAL
 

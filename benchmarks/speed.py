@@ -32,10 +32,10 @@ import click
 import pycolmap
 import torch
 
-from colporf.colmap_io import read_model
+from colporf.colmap.colmap_io import read_model
 from colporf.config import RefineConfig, confs
 from colporf.evaluate import evaluate, perturb
-from colporf.model import PoRFModel
+from colporf.porf.model import PoRFModel
 from colporf.refine import load_scene, pick_device
 from scenes import BUNDLED
 from trajectory import refine_logged, time_to
@@ -61,7 +61,7 @@ def finest(conf: RefineConfig) -> str:
 def time_preset(name: str, conf: RefineConfig, scene, device: torch.device, iters: int, warmup: int) -> dict:
     """ms per iteration of one configuration's training step on ``scene``."""
     model = PoRFModel(scene, conf).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)  # as colporf.trainer.train
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)  # as colporf.porf.trainer.train
     gen = torch.Generator(device=device).manual_seed(0)
     model.field.set_progress(1.0)
     if device.type == "cuda":

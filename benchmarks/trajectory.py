@@ -15,12 +15,12 @@ import pycolmap
 import torch
 
 import colporf.refine as cref
+from colporf.colmap.writer import align_centres, sim3_apply
 from colporf.config import RefineConfig
 from colporf.evaluate import camera_poses
 from colporf.geometry import rotation_angle_deg
-from colporf.model import PoRFModel
-from colporf.trainer import TrainResult
-from colporf.writer import align_centres, sim3_apply
+from colporf.porf.model import PoRFModel
+from colporf.porf.trainer import TrainResult
 
 
 def pose_errors(names: list[str], R: np.ndarray, C: np.ndarray, ref: dict) -> tuple[float, float]:

@@ -175,7 +175,7 @@ def mesh(out_dir: Path, resolution: int, quiet: bool, verbose: bool) -> None:
     setup_logging(quiet, verbose)
 
     def job() -> None:
-        from .mesh import write_mesh  # torch/open3d import only once the arguments are fine
+        from .porf.mesh import write_mesh  # torch/open3d import only once the arguments are fine
 
         res = write_mesh(out_dir, resolution)
         click.echo(f"colporf: mesh written to {res.ply} ({res.vertices} vertices, {res.triangles} triangles; "

@@ -8,9 +8,9 @@ import numpy as np
 import pycolmap
 
 from . import ColporfError
-from .colmap_io import read_model
+from .colmap.colmap_io import read_model
+from .colmap.writer import align_centres, sim3_apply
 from .geometry import rotation_angle_deg
-from .writer import align_centres, sim3_apply
 
 
 def camera_poses(rec: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:

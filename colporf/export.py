@@ -35,11 +35,11 @@ import pycolmap
 from tqdm import tqdm
 
 from . import ColporfError, logger
-from .cameras import checked_unprojection
-from .colmap_io import pinhole_params, read_model
+from .colmap.cameras import checked_unprojection
+from .colmap.colmap_io import pinhole_params, read_model
+from .colmap.workspace import check_images, registered_ids
+from .porf.scene import Normalisation, fit_normalisation
 from .rundir import RunDir, StopSignals, check_overlap, produce
-from .scene import Normalisation, fit_normalisation
-from .workspace import check_images, registered_ids
 
 FORMATS = ("neus", "nerfstudio", "instant-ngp")
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0])  # camera axes: OpenCV (x right, y down, z forward) -> OpenGL

@@ -5,7 +5,7 @@ stage (denser SIFT + bundle adjustment, candidates per camera layout, then keypo
 the bundle adjustment again; the same once more on the database's own matches; opt-in, the
 featuremetric BA); joint PoRF optimisation (its budget by device:
 :func:`colporf.config.joint_budget`); refit on all pairs; re-triangulation. Every stage is decided
-on the held-out pairs (:mod:`colporf.evidence`), which no stage saw; the user's other verified
+on the held-out pairs (:mod:`colporf.features.evidence`), which no stage saw; the user's other verified
 matches, triangulated with a stage's cameras, are a sanity bound.
 
 OUT_DIR is assembled in the output's run folder (:mod:`colporf.rundir`: lock, checkpoints,
@@ -27,24 +27,25 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
-from .cameras import image_observations, invertible_fraction, set_freedom
-from .colmap_io import (ImageStore, find_database, load_images, model_format, read_matches, read_model,
-                        read_verified_pairs)
+from .colmap.cameras import image_observations, invertible_fraction, set_freedom
+from .colmap.colmap_io import (ImageStore, find_database, load_images, model_format, read_matches, read_model,
+                               read_verified_pairs)
+from .colmap.rigs import scale_fixed
+from .colmap.workspace import Workspace, build_workspace, to_user_names, with_user_heldout_pairs
+from .colmap.writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
+                            updated_model)
 from .config import RefineConfig, joint_budget, validate
-from .evidence import Evidence, evidence, heldout_distances, significantly_lower
-from .featuremetric import featuremetric_ba, intrinsics_blocks
-from .features import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
+from .features.evidence import Evidence, evidence, heldout_distances, significantly_lower
+from .features.featuremetric import featuremetric_ba, intrinsics_blocks
+from .features.keypoints import adjust_keypoints, read_shapes, write_adjusted
+from .features.sift_ba import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
 from .geometry import rotation_angle_deg
-from .keypoints import adjust_keypoints, read_shapes, write_adjusted
-from .model import PoRFModel
+from .porf.fields.sdf import FIELD_FILE
+from .porf.model import PoRFModel
+from .porf.scene import Scene, build_scene
+from .porf.trainer import TrainResult, train
 from .report import NOT_RUN_FOR_TIME, make_report, plot_report
-from .rigs import scale_fixed
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
-from .scene import Scene, build_scene
-from .trainer import TrainResult, train
-from .workspace import Workspace, build_workspace, to_user_names, with_user_heldout_pairs
-from .writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
-                     updated_model)
 
 
 def pick_device(name: str) -> torch.device:
@@ -272,7 +273,7 @@ FEATUREMETRIC = "featuremetric_ba"  # its stage name
 def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, ev_start: Evidence, ev_in: Evidence,
                         stages: dict, log: Path, show_progress: bool, images: ImageStore,
                         image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
-    """Featuremetric BA (:func:`colporf.featuremetric.featuremetric_ba`) of the decided feature
+    """Featuremetric BA (:func:`colporf.features.featuremetric.featuremetric_ba`) of the decided feature
     stage, kept as :func:`keypoint_gate` decides (a lower held-out mean: the feature stage it starts
     from was itself significantly better than the input). Rigs are left out (one pose per image)."""
     if any(len(frame.data_ids) > 1 for frame in feat.rec.frames.values()):
@@ -435,7 +436,7 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
     feature stage with held-out pairs (``refittable`` in :func:`_refine`): the denser tracks get
     the held-out pairs matched into their database (``DENSE_DB`` in ``folder``), the database's
     own tracks take them from the user's matches
-    (:func:`colporf.workspace.with_user_heldout_pairs`)."""
+    (:func:`colporf.colmap.workspace.with_user_heldout_pairs`)."""
     own = stages.get(USER_TRACKS, {}).get("kept", False)
     if own:
         layout, ka = stages[USER_TRACKS]["layout"], stages[USER_TRACKS].get("keypoint_adjustment", {})
@@ -498,9 +499,6 @@ def joint_model(start: pycolmap.Reconstruction, scene: Scene, result: TrainResul
                 continue
             cameras[cam_id] = cam
     return updated_model(start, scene.image_ids, R_out, C_out, cameras), sim
-
-
-FIELD_FILE = "field.pt"
 
 
 def save_field(path: Path, model: PoRFModel, scene: Scene, sim: pycolmap.Sim3d, joint_kept: bool) -> None:

@@ -10,13 +10,13 @@ import pycolmap
 import torch
 
 from . import __version__, logger
-from .cameras import intrinsics_change
+from .colmap.cameras import intrinsics_change
+from .colmap.rigs import describe_rigs
 from .config import RefineConfig
-from .features import FeatureResult
+from .features.sift_ba import FeatureResult
 from .geometry import rotation_angle_deg
-from .rigs import describe_rigs
-from .scene import Normalisation
-from .trainer import TrainResult
+from .porf.scene import Normalisation
+from .porf.trainer import TrainResult
 
 
 FOCAL_FLAG = 0.05  # relative focal change reported as large

@@ -12,8 +12,8 @@ import pytest
 import torch
 from click.testing import CliRunner, Result
 
-from colporf.cameras import WITH_K2
 from colporf.cli import main
+from colporf.colmap.cameras import WITH_K2
 from colporf.evaluate import perturb
 
 BUNDLED = Path(__file__).resolve().parents[1] / "examples" / "scene"

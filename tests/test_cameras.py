@@ -11,9 +11,9 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from colporf.cameras import (apply_groups, photo_tags, physical_groups, regrouped, turn_pixels, turn_rotation,
-                             turned)
-from colporf.workspace import registered_ids
+from colporf.colmap.cameras import (apply_groups, photo_tags, physical_groups, regrouped, turn_pixels, turn_rotation,
+                                    turned)
+from colporf.colmap.workspace import registered_ids
 from variants import TRUE, layouts
 
 

@@ -10,8 +10,8 @@ import pycolmap
 import pytest
 import torch
 
-from colporf.colmap_io import Unprojector, read_matches, read_model
-from colporf.workspace import build_workspace
+from colporf.colmap.colmap_io import Unprojector, read_matches, read_model
+from colporf.colmap.workspace import build_workspace
 from colporf.geometry import undistorted_normalised
 from conftest import BUNDLED
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from colporf.colmap_io import read_verified_pairs
+from colporf.colmap.colmap_io import read_verified_pairs
 from conftest import BUNDLED, TINY_JOINT_ARGS, camera_layout, run_cli, tree_hashes
 
 

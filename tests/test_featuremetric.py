@@ -9,16 +9,16 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colporf.cameras import CameraGroup
-from colporf.colmap_io import ImageStore, load_images
+from colporf.colmap.cameras import CameraGroup
+from colporf.colmap.colmap_io import ImageStore, load_images
+from colporf.colmap.workspace import build_workspace, registered_ids
+from colporf.colmap.writer import triangulate
 from colporf.config import FeaturemetricConfig, KeypointConfig, RefineConfig
 from colporf.evaluate import evaluate, perturb
-from colporf.evidence import evidence
-from colporf.featuremetric import featuremetric_ba, intrinsics_blocks
-from colporf.features import FeatureResult, _solve
+from colporf.features.evidence import evidence
+from colporf.features.featuremetric import featuremetric_ba, intrinsics_blocks
+from colporf.features.sift_ba import FeatureResult, _solve
 from colporf.refine import FEATUREMETRIC, featuremetric_stage
-from colporf.workspace import build_workspace, registered_ids
-from colporf.writer import triangulate
 from conftest import BUNDLED
 
 TURN = 0.1  # deg: every pose is turned this far about its centre (random axes)

@@ -10,16 +10,16 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colporf import ColporfError, features
-
-from colporf.cameras import physical_groups, set_freedom
-from colporf.colmap_io import read_matches, read_model
+from colporf import ColporfError
+from colporf.colmap.cameras import physical_groups, set_freedom
+from colporf.colmap.colmap_io import read_matches, read_model
+from colporf.colmap.workspace import build_workspace, registered_ids
+from colporf.colmap.writer import triangulate
 from colporf.config import FeatureConfig
 from colporf.evaluate import perturb
-from colporf.features import (MIN_MATCH_FEATURES, MIN_SIFT_SIZE, adjust, bundle_adjust, dense_database, densify,
-                              match_features, sift_image_size)
-from colporf.workspace import build_workspace, registered_ids
-from colporf.writer import triangulate
+from colporf.features import sift_ba
+from colporf.features.sift_ba import (MIN_MATCH_FEATURES, MIN_SIFT_SIZE, adjust, bundle_adjust, dense_database, densify,
+                                      match_features, sift_image_size)
 from conftest import BUNDLED, tree_hashes
 
 TRUE_PP = np.array([161.5, 119.0])  # examples/make_scene.py; SfM left it at the centre (160, 120)
@@ -85,7 +85,7 @@ def test_bundle_adjustment_rounds_stop_where_the_time_budget_says(tmp_path: Path
 def test_the_pixel_budget_reaches_the_extraction(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")
-    monkeypatch.setattr(features, "MIN_SIFT_SIZE", 16)
+    monkeypatch.setattr(sift_ba, "MIN_SIFT_SIZE", 16)
     n_kp = []
     for pixels in (1e9, len(ws.names) * 160 * 120):  # full size (320 x 240), then half
         dense = densify(ws, FeatureConfig(sift_pixels=pixels), tmp_path / f"dense{pixels:g}.db", tmp_path / "log",
@@ -164,6 +164,6 @@ def test_a_non_finite_bundle_adjustment_stops_the_stage(tmp_path: Path, monkeypa
             pycolmap.Rotation3d(), np.array([np.nan, 0.0, 0.0])))
         return out
 
-    monkeypatch.setattr(features, "bundle_adjust", nan_pose)
+    monkeypatch.setattr(sift_ba, "bundle_adjust", nan_pose)
     with pytest.raises(ColporfError, match="the feature stage produced non-finite values"):
-        features.adjust(ws, ws.database, "all", FeatureConfig(), tmp_path / "log", show_progress=False)
+        sift_ba.adjust(ws, ws.database, "all", FeatureConfig(), tmp_path / "log", show_progress=False)

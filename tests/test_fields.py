@@ -8,12 +8,12 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from colporf.colmap_io import read_model
+from colporf.colmap.colmap_io import read_model
 from colporf.config import RefineConfig
-from colporf.fields.encodings import DenseGrid, TriPlane
-from colporf.model import PoRFModel
+from colporf.porf.fields.encodings import DenseGrid, TriPlane
+from colporf.porf.model import PoRFModel
+from colporf.porf.trainer import train
 from colporf.refine import load_scene
-from colporf.trainer import train
 
 from conftest import BUNDLED
 

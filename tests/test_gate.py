@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colporf.cameras import physical_groups
-from colporf.colmap_io import load_images, read_matches, read_model
+from colporf.colmap.cameras import physical_groups
+from colporf.colmap.colmap_io import load_images, read_matches, read_model
+from colporf.colmap.workspace import (build_workspace, registered_ids, split_heldout, to_user_names,
+                                      with_user_heldout_pairs)
+from colporf.colmap.writer import triangulate
 from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
-from colporf.evidence import Evidence, evidence, heldout_distances, significantly_lower
-from colporf.features import FeatureResult, adjust, bundle_adjust
+from colporf.features.evidence import Evidence, evidence, heldout_distances, significantly_lower
+from colporf.features.sift_ba import FeatureResult, adjust, bundle_adjust
 from colporf.refine import USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
-from colporf.workspace import (build_workspace, registered_ids, split_heldout, to_user_names,
-                               with_user_heldout_pairs)
-from colporf.writer import triangulate
 
 from conftest import BUNDLED
 

@@ -15,11 +15,11 @@ import pycolmap
 import pytest
 import torch
 
-from colporf import keypoints
-from colporf.colmap_io import ImageStore, Matches, load_images, read_matches
+from colporf.colmap.colmap_io import ImageStore, Matches, load_images, read_matches
+from colporf.colmap.workspace import build_workspace, registered_ids
 from colporf.config import KeypointConfig
-from colporf.keypoints import adjust_keypoints, build_tracks, read_shapes
-from colporf.workspace import build_workspace, registered_ids
+from colporf.features import keypoints
+from colporf.features.keypoints import adjust_keypoints, build_tracks, read_shapes
 from conftest import BUNDLED
 
 ROOT = Path(__file__).resolve().parents[1]

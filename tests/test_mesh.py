@@ -27,10 +27,10 @@ import pytest
 import torch
 from PIL import Image
 
+from colporf.colmap.writer import align_centres
 from colporf.config import FieldConfig
-from colporf.fields.sdf import SceneField
-from colporf.mesh import extract_mesh, load_field
-from colporf.writer import align_centres
+from colporf.porf.fields.sdf import SceneField
+from colporf.porf.mesh import extract_mesh, load_field
 from conftest import BUNDLED, run_cli, tree_hashes
 
 SEED = 0

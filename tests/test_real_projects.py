@@ -16,13 +16,13 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colporf.cameras import radial_k2, turned
+from colporf.colmap.cameras import radial_k2, turned
+from colporf.colmap.workspace import build_workspace, to_user_names
 from colporf.config import FeatureConfig, RefineConfig
 from colporf.evaluate import evaluate
-from colporf.evidence import SANE_LOSS, evidence
-from colporf.features import adjust, bundle_adjust, camera_groups, densify
+from colporf.features.evidence import SANE_LOSS, evidence
+from colporf.features.sift_ba import adjust, bundle_adjust, camera_groups, densify
 from colporf.refine import choose_feature_stage, load_scene
-from colporf.workspace import build_workspace, to_user_names
 from conftest import BUNDLED, camera_layout, copy_project, run_cli, tree_hashes
 from variants import DISTORTION, TRUE, distorted, layouts, one_camera, overfitted, radial, read_db, upscaled
 

@@ -24,10 +24,10 @@ import pytest
 import torch
 
 from colporf import ColporfError
+from colporf.colmap.writer import check_finite
 from colporf.config import RefineConfig, apply_overrides
 from colporf.refine import main as refine_main
 from colporf.rundir import Interrupted, StopSignals
-from colporf.writer import check_finite
 from conftest import TINY_JOINT, TINY_JOINT_ARGS, copy_project, run_cli, tree_hashes
 
 COLPORF = Path(sys.executable).with_name("colporf")

@@ -3,8 +3,8 @@
 import torch
 
 from colporf.config import FieldConfig, RenderConfig
-from colporf.fields.sdf import SceneField
-from colporf.render import importance_depths, render, sample_depths
+from colporf.porf.fields.sdf import SceneField
+from colporf.porf.render import importance_depths, render, sample_depths
 
 
 def rays(n: int = 64) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,12 +10,12 @@ import numpy as np
 import pycolmap
 import torch
 
+from colporf.colmap.workspace import build_workspace, to_user_names
 from colporf.config import FeatureConfig, RefineConfig
 from colporf.evaluate import evaluate
-from colporf.features import adjust
-from colporf.model import PoRFModel
+from colporf.features.sift_ba import adjust
+from colporf.porf.model import PoRFModel
 from colporf.refine import load_scene
-from colporf.workspace import build_workspace, to_user_names
 from conftest import run_cli, tree_hashes
 from test_export import check_neus, export, round_trip
 

@@ -7,13 +7,13 @@ import pycolmap
 import pytest
 import torch
 
-from colporf.cameras import distortion_turn, turn_rotation, turned
-from colporf.colmap_io import pinhole_params
+from colporf.colmap.cameras import distortion_turn, turn_rotation, turned
+from colporf.colmap.colmap_io import pinhole_params
+from colporf.colmap.writer import refined_camera
 from colporf.config import IntrinsicsConfig, PoseConfig
-from colporf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
 from colporf.geometry import so3_exp, so3_log_np
-from colporf.scene import fit_normalisation
-from colporf.writer import refined_camera
+from colporf.porf.fields.pose import IntrinsicsResidual, PerFramePose, PoseResidualField
+from colporf.porf.scene import fit_normalisation
 
 
 def test_normalisation_inverse_is_identity_and_robust_to_outliers():
@@ -132,7 +132,7 @@ def bundled_scene(tmp_path_factory: pytest.TempPathFactory):
     """The bundled scene's tensors, as the joint stage gets them (no feature stage)."""
     from pathlib import Path
 
-    from colporf.colmap_io import read_model
+    from colporf.colmap.colmap_io import read_model
     from colporf.config import RefineConfig
     from colporf.refine import load_scene
 
@@ -155,7 +155,7 @@ def test_a_single_camera_project_is_one_frame_per_image_exactly(bundled_scene):
 
 def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(bundled_scene):
     from colporf.config import RenderConfig
-    from colporf.render import sample_depths, sample_rays, surface_depths
+    from colporf.porf.render import sample_depths, sample_rays, surface_depths
 
     scene = bundled_scene
     conf = RenderConfig(rays=512, images_per_batch=8, track_rays=0.5)
@@ -184,7 +184,7 @@ def test_track_rays_pass_through_their_points_and_get_samples_at_their_depth(bun
 
 
 def test_pose_preconditioner_equalises_the_projection_sensitivity(bundled_scene):
-    from colporf.fields.pose import pose_preconditioner
+    from colporf.porf.fields.pose import pose_preconditioner
 
     scene = bundled_scene
     pad = 0.1

@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from colporf.colmap.writer import native_stderr_to
 from colporf.evaluate import perturb
-from colporf.writer import native_stderr_to
 from conftest import BUNDLED, PERTURB_DEG, PERTURB_FRAC, PERTURB_SEED
 
 TRUE = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[300.0, 300.0, 161.5, 119.0])

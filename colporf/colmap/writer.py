@@ -12,12 +12,15 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pycolmap
 
-from . import ColporfError
-from .scene import Normalisation
+from .. import ColporfError
+
+if TYPE_CHECKING:  # an annotation only: the joint stage's scene is above this package
+    from ..porf.scene import Normalisation
 
 
 def sim3_apply(sim: pycolmap.Sim3d, R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -28,7 +31,7 @@ def sim3_apply(sim: pycolmap.Sim3d, R: np.ndarray, C: np.ndarray) -> tuple[np.nd
 
 def align_centres(src: np.ndarray, tgt: np.ndarray, robust: bool, scale: bool = True) -> pycolmap.Sim3d:
     """tgt_from_src on camera centres: Umeyama, or LO-RANSAC at 2% of the scene extent; without
-    ``scale`` a rigid motion (rigs whose sensor offsets fix the scale: :func:`colporf.rigs.scale_fixed`).
+    ``scale`` a rigid motion (rigs whose sensor offsets fix the scale: :func:`colporf.colmap.rigs.scale_fixed`).
 
     Fewer than 3 cameras do not fix a similarity: identity then.
     """

@@ -5,11 +5,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..config import RefineConfig
+from ..geometry import contract, undistorted_normalised
 from . import losses
-from .config import RefineConfig
 from .fields.pose import IntrinsicsResidual, make_pose_model, pose_preconditioner
 from .fields.sdf import SceneField
-from .geometry import contract, undistorted_normalised
 from .render import render, sample_rays
 from .scene import Scene
 

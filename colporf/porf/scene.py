@@ -13,10 +13,10 @@ import pycolmap
 import torch
 from torch import Tensor
 
-from . import ColporfError, logger
-from .cameras import CameraGroup, distortion_turn, turn_rotation
-from .colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
-from .rigs import frame_layout
+from .. import ColporfError, logger
+from ..colmap.cameras import CameraGroup, distortion_turn, turn_rotation
+from ..colmap.colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
+from ..colmap.rigs import frame_layout
 
 
 @dataclass(frozen=True)

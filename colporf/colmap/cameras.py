@@ -23,7 +23,7 @@ import numpy as np
 import pycolmap
 from PIL import Image as PILImage
 
-from . import logger
+from .. import logger
 from .rigs import copy_rig, rig_cameras
 
 MIN_FOCAL_TOLERANCE = 0.05  # a group's focal length may move this fraction from where it started ...

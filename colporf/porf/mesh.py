@@ -26,11 +26,10 @@ import torch
 from PIL import Image
 from skimage.measure import marching_cubes as skimage_mc
 
-from . import ColporfError, logger
-from .config import FieldConfig
-from .fields.sdf import SceneField
-from .geometry import contract
-from .refine import FIELD_FILE
+from .. import ColporfError, logger
+from ..config import FieldConfig
+from ..geometry import contract
+from .fields.sdf import FIELD_FILE, SceneField
 
 MESH_FILE, PREVIEW_FILE = "mesh.ply", "mesh.png"
 OUTSIDE = 1.0  # SDF value given to grid points beyond the unit sphere: never surface

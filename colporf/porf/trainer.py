@@ -14,11 +14,11 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from . import ColporfError, logger
-from .config import RefineConfig
-from .geometry import rotation_angle_deg
+from .. import ColporfError, logger
+from ..config import RefineConfig
+from ..geometry import rotation_angle_deg
+from ..rundir import Interrupted, StopSignals, torch_save
 from .model import PoRFModel
-from .rundir import Interrupted, StopSignals, torch_save
 
 
 @dataclass

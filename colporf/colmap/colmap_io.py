@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import ColporfError, logger
+from .. import ColporfError, logger
 from .cameras import checked_unprojection
 from .rigs import check_rigs
 

@@ -19,9 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .config import RenderConfig
+from ..config import RenderConfig
+from ..geometry import contract, undistorted_normalised
 from .fields.sdf import SceneField
-from .geometry import contract, undistorted_normalised
 from .scene import Scene
 
 

@@ -11,8 +11,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..config import FieldConfig
+from ...config import FieldConfig
 from .encodings import DenseGrid, Fourier, TriPlane
+
+FIELD_FILE = "field.pt"  # a SceneField in an output folder: written by refine.save_field, read by mesh.load_field
 
 
 class GridSDF(nn.Module):

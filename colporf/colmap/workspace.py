@@ -14,7 +14,7 @@ spaces), so everything COLMAP touches is rebuilt here, with the model as the tru
 - ``rec``: a copy of the model with the safe names, for COLMAP calls on the workspace;
 - ``heldout``: a fixed share of the verified pairs, kept out of ``database.db``, so no stage is
   fitted to their matches: the final check between the feature and the joint stage
-  (:func:`colporf.evidence.heldout_distances`).
+  (:func:`colporf.features.evidence.heldout_distances`).
 
 The user's database is read from a byte copy (pycolmap upgrades old schemas on open) and
 never opened in place.
@@ -34,7 +34,7 @@ import numpy as np
 import pycolmap
 from PIL import Image as PILImage
 
-from . import ColporfError, logger
+from .. import ColporfError, logger
 from .colmap_io import MIN_INLIERS, VERIFIED
 KEYPOINT_MARGIN = 2.0  # px outside the image a keypoint may lie before the database is refused
 

@@ -21,10 +21,10 @@ import numpy as np
 import pycolmap
 import torch
 
-from .cameras import checked_unprojection
-from .geometry import sampson_sq, skew
-from .workspace import HeldOutPair, Workspace
-from .writer import triangulate
+from ..colmap.cameras import checked_unprojection
+from ..colmap.workspace import HeldOutPair, Workspace
+from ..colmap.writer import triangulate
+from ..geometry import sampson_sq, skew
 
 HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
 # wrong matches a verified pair still holds weigh the same under every candidate

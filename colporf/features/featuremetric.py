@@ -1,7 +1,7 @@
 """Featuremetric bundle adjustment: poses and points moved so that every projection of a 3D point
 looks like the point's reference descriptor (the second half of Pixel-Perfect SfM).
 
-Keypoint adjustment (:mod:`colporf.keypoints`) aligns each track to one fixed reference keypoint,
+Keypoint adjustment (:mod:`colporf.features.keypoints`) aligns each track to one fixed reference keypoint,
 which keeps that keypoint's SIFT noise; here the 3D point is the gauge. Each point's reference is a
 robust (Cauchy) mean of its observations' descriptors, fixed before the optimisation, and the
 cost is sum rho(|d_ij(pi(T_i, X_j)) - f_j|^2) over the observations, with the same weight-free
@@ -27,10 +27,10 @@ import scipy.sparse as sp
 import torch
 from tqdm import tqdm
 
-from . import logger
-from .cameras import CameraGroup
-from .colmap_io import ImageStore
-from .config import FeaturemetricConfig, KeypointConfig
+from .. import logger
+from ..colmap.cameras import CameraGroup
+from ..colmap.colmap_io import ImageStore
+from ..config import FeaturemetricConfig, KeypointConfig
 from .keypoints import (MAX_AFFINE, Describer, Tracks, contrast, crop_radius, extract_windows, read_shapes,
                         relative_warps)
 

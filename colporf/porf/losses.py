@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from .geometry import fundamental, sampson_sq
+from ..geometry import fundamental, sampson_sq
 
 
 def colour_l1(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:

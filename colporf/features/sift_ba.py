@@ -7,7 +7,7 @@ multi-view tracks and a robust loss do. DTU scan65, mean rotation error after on
 principal point and distortion free: 0.368 deg on the mapper's 3.3k tracks with a squared loss
 (COLMAP's), 0.220 with a Cauchy loss, 0.187 on the 7.8k tracks of denser SIFT with a Cauchy loss.
 
-Intrinsics are refined per physical camera (:mod:`colporf.cameras`), only as far as the
+Intrinsics are refined per physical camera (:mod:`colporf.colmap.cameras`), only as far as the
 evidence supports, and a bundle adjustment that leaves a camera model non-invertible where it
 was invertible is undone. Everything runs on the private workspace; the user's database is never
 touched.
@@ -27,14 +27,14 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import ColporfError, logger
-from .cameras import (WITH_K2, CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
-                      invertible_fraction, onto_groups, photo_tags, physical_groups, radial_k2, regrouped,
-                      set_freedom)
-from .config import FeatureConfig
-from .rigs import non_reference_cameras, rig_freedom, scale_fixed
-from .workspace import Workspace, registered_ids
-from .writer import align_centres, check_finite, native_stderr_to, triangulate
+from .. import ColporfError, logger
+from ..colmap.cameras import (WITH_K2, CameraGroup, apart_groups, apply_groups, image_observations, intrinsics_change,
+                              invertible_fraction, onto_groups, photo_tags, physical_groups, radial_k2, regrouped,
+                              set_freedom)
+from ..colmap.rigs import non_reference_cameras, rig_freedom, scale_fixed
+from ..colmap.workspace import Workspace, registered_ids
+from ..colmap.writer import align_centres, check_finite, native_stderr_to, triangulate
+from ..config import FeatureConfig
 
 DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
@@ -201,7 +201,7 @@ def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads:
            free_sensors: set[int]) -> None:
     """One pycolmap BA (Cauchy loss) on ``rec`` in place: frame poses and points, plus what ``free``
     says for every camera not in ``constant``, and the sensor_from_rig of the rig sensors (camera
-    ids) in ``free_sensors``. Gauge: where fixed rigs fix the scale (:func:`colporf.rigs.scale_fixed`),
+    ids) in ``free_sensors``. Gauge: where fixed rigs fix the scale (:func:`colporf.colmap.rigs.scale_fixed`),
     one frame's pose (fixing a second camera's distance too would impose the start's scale against
     the rig's); else COLMAP's two cameras."""
     opts = pycolmap.BundleAdjustmentOptions()
@@ -314,7 +314,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     cameras: 2.5k observations, and a BA on them makes the poses worse, 4.9 deg), and each round
     with better poses recovers more (30k, then 45k observations: 0.39 deg). ``layout`` (see
     :func:`camera_groups`) ``physical`` refines the photos' physical cameras as one each, with
-    every image whose camera changes posed again first (:func:`colporf.cameras.onto_groups`);
+    every image whose camera changes posed again first (:func:`colporf.colmap.cameras.onto_groups`);
     ``apart`` every COLMAP camera alone, ``own`` likewise but a camera seen in a single image may
     refine its intrinsics too (``conf.min_images`` 1: phone photos whose crop or focus differs per
     image).

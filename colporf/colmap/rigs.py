@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from . import ColporfError
-from .geometry import rotation_angle_deg
+from .. import ColporfError
+from ..geometry import rotation_angle_deg
 
 BASELINE_EPS = 1e-9  # sensor_from_rig translations below this (world units) are a shared centre
 

@@ -7,8 +7,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
-from ..config import IntrinsicsConfig, PoseConfig
-from ..geometry import so3_exp, so3_log_np
+from ...config import IntrinsicsConfig, PoseConfig
+from ...geometry import so3_exp, so3_log_np
 
 if TYPE_CHECKING:
     from ..scene import Scene

@@ -44,9 +44,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
-from . import logger
-from .colmap_io import ImageStore, Matches
-from .config import KeypointConfig
+from .. import logger
+from ..colmap.colmap_io import ImageStore, Matches
+from ..config import KeypointConfig
 
 ORIENTATIONS = 8  # gradient orientation bins of the ``orientations`` descriptor
 GRID_STEP = 2.0  # px between the 3x3 sampling points of the ``orientations`` descriptor
