@@ -32,7 +32,7 @@ _handler = signal.getsignal(signal.SIGTERM)  # None: one set outside Python, lef
 if _handler is not None and threading.current_thread() is threading.main_thread():
     signal.signal(signal.SIGTERM, _handler)
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 logger = logging.getLogger("colporf")
 logger.addHandler(logging.NullHandler())
