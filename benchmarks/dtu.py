@@ -86,7 +86,7 @@ ROWS = {
 }
 ABLATION = ("P1", "P2", "P3", "P4")
 QUICK_ROWS = ("U", "K", "P4", "P1")
-SHORT_ITERS = 500  # the default budget; 3 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U): ~8 min
+SHORT_ITERS = 500  # the default budget; 4 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U, K)
 QUICK_ITERS = 20
 
 
