@@ -42,6 +42,7 @@ QUICK: dict[str, tuple[list[str], str]] = {
     "fuzz.py": (["--quick", "--out", "{work}/fuzz"], "| all |"),
     "camera_models.py": (["--quick"], "| RADIAL, all free |"),
     "stops.py": (["--quick"], "| SIGINT |"),
+    "stages.py": (["--quick", "--work", "{work}/stages", "--threads", "1"], "| . . SIFT extraction |"),
 }
 AFTER = {"mesh_dtu.py": "dtu.py"}  # script -> the script whose output it reads
 SUITE = {"keypoints.py": "tests/test_keypoints.py", "real.py": "tests/test_real_projects.py",

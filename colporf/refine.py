@@ -44,6 +44,7 @@ from .porf.fields.sdf import FIELD_FILE
 from .porf.model import PoRFModel
 from .porf.scene import Scene, build_scene
 from .porf.trainer import TrainResult, train
+from .profiling import recorded, reset, step
 from .report import NOT_RUN_FOR_TIME, make_report, plot_report
 from .rundir import RunDir, StopSignals, atomic_write, check_overlap, fingerprint, produce, torch_save
 
@@ -130,20 +131,23 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     f, mode = conf.features, conf.intrinsics.mode
     dense = densify(ws, f, folder / DENSE_DB, log, show_progress) if f.densify else ws.database
     t = time.perf_counter()
-    physical = adjust(ws, dense, mode, f, log, show_progress, may_continue=clock.permits)
+    with step("physical cameras"):
+        physical = adjust(ws, dense, mode, f, log, show_progress, may_continue=clock.permits)
     clock.unit = time.perf_counter() - t
     if not f.bundle_adjust:
         return physical, physical.rec, ev_in
     candidates = {"feature_stage": physical}
     if any(len(g.camera_ids) > 1 for g in physical.groups) and clock.allows("feature_stage_cameras_apart", stages):
         logger.info("feature stage again with every COLMAP camera on its own")
-        candidates["feature_stage_cameras_apart"] = adjust(ws, dense, mode, f, log, show_progress, layout="apart",
-                                                           may_continue=clock.permits)
+        with step("cameras apart"):
+            candidates["feature_stage_cameras_apart"] = adjust(ws, dense, mode, f, log, show_progress, layout="apart",
+                                                               may_continue=clock.permits)
     apart = candidates.get("feature_stage_cameras_apart", physical)
     if (mode != "none" and any(len(g.image_ids) < f.min_images for g in apart.groups)
             and clock.allows("feature_stage_own_intrinsics", stages)):
         logger.info("feature stage again with every COLMAP camera on its own, refining its own intrinsics")
-        own = adjust(ws, dense, mode, f, log, show_progress, layout="own", may_continue=clock.permits)
+        with step("own intrinsics"):
+            own = adjust(ws, dense, mode, f, log, show_progress, layout="own", may_continue=clock.permits)
         if [g.free for g in own.groups] != [g.free for g in apart.groups]:
             candidates["feature_stage_own_intrinsics"] = own
     name, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
@@ -196,6 +200,7 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
     return chosen, evs
 
 
+@step("keypoint adjustment")
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                    ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
                    show_progress: bool, images: ImageStore, image_ids: list[int],
@@ -208,6 +213,7 @@ def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
 
 
+@step("database's own matches")
 def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
                       show_progress: bool, images: ImageStore, image_ids: list[int],
@@ -270,6 +276,7 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
 FEATUREMETRIC = "featuremetric_ba"  # its stage name
 
 
+@step("featuremetric BA")
 def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, ev_start: Evidence, ev_in: Evidence,
                         stages: dict, log: Path, show_progress: bool, images: ImageStore,
                         image_ids: list[int]) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
@@ -342,6 +349,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     return kept
 
 
+@step("feature stage")
 def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
                             log: Path, show_progress: bool, images: ImageStore, image_ids: list[int],
                             clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
@@ -426,6 +434,7 @@ def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, b
     logger.info("joint optimisation not run: %s", reason)
 
 
+@step("refit on all pairs")
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
                     image_ids: list[int], clock: Clock) -> FeatureResult | None:
@@ -536,6 +545,7 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     the end or not at all. SIGINT/SIGTERM stop between two steps (:class:`Interrupted`, with what
     was kept); ``resume`` continues from what a stopped run of the same inputs and settings kept."""
     t0 = time.perf_counter()
+    reset()
     validate(conf)
     device = pick_device(conf.device)
     by_default = conf.iters is None
@@ -625,6 +635,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     report = make_report(conf, image_ids, num_pairs, rec, to_user_names(start, ws.names), final, result,
                          sim, norm, feat, stages, timings, device, held, regrouped)
     report["resumed"] = resumed
+    report["profile"] = recorded()  # what ran in this process: a resumed run's saved steps are not in it
     (out / "report.json").write_text(json.dumps(report, indent=1))
     if joint is not None:
         save_field(out / FIELD_FILE, joint.model, joint.scene, joint.sim, stages["joint_stage"]["kept"])

@@ -83,6 +83,23 @@ def test_report_is_complete(default_refine: dict):
     assert summary["not_run_for_time"] == []  # the bundled scene is far inside the time budget
 
 
+
+def test_report_profiles_every_step(default_refine: dict):
+    """``profile``: every step that costs time, nested under its stage, summed over its calls."""
+    report = json.loads((default_refine["out"] / "report.json").read_text())
+    steps = {s["step"]: s for s in report["profile"]}
+    sift = "feature stage/denser SIFT"
+    for name in (f"{sift}/SIFT extraction", f"{sift}/matching and verification",
+                 "feature stage/physical cameras/triangulation", "feature stage/physical cameras/bundle adjustment",
+                 "feature stage/keypoint adjustment/adjusting keypoints", "refit on all pairs/bundle adjustment",
+                 "held-out evidence", "triangulation"):
+        assert steps[name]["calls"] >= 1 and steps[name]["seconds"] > 0 and steps[name]["peak_rss_gib"] > 0.1, name
+    assert steps["feature stage/physical cameras/bundle adjustment"]["calls"] >= 2  # rounds while the tracks grow
+    for key, s in steps.items():  # an outer step's time holds its inner steps'
+        inner = [t["seconds"] for k, t in steps.items() if k.startswith(key + "/") and "/" not in k[len(key) + 1:]]
+        assert sum(inner) <= s["seconds"] + 1e-3, key
+    assert sum(s["seconds"] for k, s in steps.items() if "/" not in k) <= report["timings_s"]["total"]
+
 def test_a_spent_time_budget_leaves_out_the_optional_steps_and_says_so(perturbed_project: Path, tmp_path: Path):
     """A budget the first candidate alone exhausts (1 s): keypoint adjustment, the database's own
     tracks and the refit on all pairs do not start; the output is the candidate the held-out pairs

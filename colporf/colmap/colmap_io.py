@@ -18,6 +18,7 @@ import pycolmap
 from tqdm import tqdm
 
 from .. import ColporfError, logger
+from ..profiling import step
 from .cameras import checked_unprojection
 from .rigs import check_rigs
 
@@ -298,6 +299,7 @@ class ImageStore:
     scale: np.ndarray  # [N x 2] full size / stored size
 
 
+@step("loading images")
 def load_images(rec: pycolmap.Reconstruction, image_ids: list[int], images_dir: Path, max_size: int,
                 show_progress: bool) -> ImageStore:
     """Decode the registered images once, downscaled to ``max_size`` (the longest side)."""

@@ -35,6 +35,7 @@ import pycolmap
 from PIL import Image as PILImage
 
 from .. import ColporfError, logger
+from ..profiling import step
 from .colmap_io import MIN_INLIERS, VERIFIED
 KEYPOINT_MARGIN = 2.0  # px outside the image a keypoint may lie before the database is refused
 
@@ -216,6 +217,7 @@ def _read_user_matches(db: pycolmap.Database, source: Path, rec: pycolmap.Recons
     return keypoints, pairs
 
 
+@step("workspace")
 def build_workspace(rec: pycolmap.Reconstruction, images_dir: Path, database: Path, root: Path,
                     holdout: float = 0.0) -> Workspace:
     """Check the images and the database against the model and build the private workspace in

@@ -18,6 +18,7 @@ import numpy as np
 import pycolmap
 
 from .. import ColporfError
+from ..profiling import step
 
 if TYPE_CHECKING:  # an annotation only: the joint stage's scene is above this package
     from ..porf.scene import Normalisation
@@ -113,6 +114,7 @@ def native_stderr_to(path: Path) -> Iterator[None]:
             os.close(saved)
 
 
+@step("triangulation")
 def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path,
                 log: Path) -> pycolmap.Reconstruction:
     """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator),

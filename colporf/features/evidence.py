@@ -25,6 +25,7 @@ from ..colmap.cameras import checked_unprojection
 from ..colmap.workspace import HeldOutPair, Workspace
 from ..colmap.writer import triangulate
 from ..geometry import sampson_sq, skew
+from ..profiling import step
 
 HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
 # wrong matches a verified pair still holds weigh the same under every candidate
@@ -56,6 +57,7 @@ class Evidence:
         return asdict(self)
 
 
+@step("held-out evidence")
 def evidence(rec: pycolmap.Reconstruction, ws: Workspace, log: Path) -> Evidence:
     """Triangulate the user's verified matches with ``rec``'s poses and cameras (workspace names)."""
     tri = triangulate(rec, ws.database, ws.images, ws.root / "evidence", log)

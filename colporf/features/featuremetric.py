@@ -31,6 +31,7 @@ from .. import logger
 from ..colmap.cameras import CameraGroup
 from ..colmap.colmap_io import ImageStore
 from ..config import FeaturemetricConfig, KeypointConfig
+from ..profiling import step
 from .keypoints import (MAX_AFFINE, Describer, Tracks, contrast, crop_radius, extract_windows, read_shapes,
                         relative_warps)
 
@@ -285,6 +286,7 @@ def intrinsics_blocks(rec: pycolmap.Reconstruction, groups: list[CameraGroup],
     return blocks
 
 
+@step("featuremetric bundle adjustment")
 def featuremetric_ba(rec: pycolmap.Reconstruction, database: Path, images: ImageStore, image_ids: list[int],
                      kconf: KeypointConfig, conf: FeaturemetricConfig, show_progress: bool,
                      blocks: list[tuple[list[int], np.ndarray]] = ()) -> tuple[pycolmap.Reconstruction, dict]:

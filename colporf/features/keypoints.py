@@ -47,6 +47,7 @@ from tqdm import tqdm
 from .. import logger
 from ..colmap.colmap_io import ImageStore, Matches
 from ..config import KeypointConfig
+from ..profiling import step
 
 ORIENTATIONS = 8  # gradient orientation bins of the ``orientations`` descriptor
 GRID_STEP = 2.0  # px between the 3x3 sampling points of the ``orientations`` descriptor
@@ -400,6 +401,7 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     return torch.where(converged[:, None], delta, torch.zeros_like(delta)), converged
 
 
+@step("adjusting keypoints")
 def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, images: ImageStore, image_ids: list[int],
                      conf: KeypointConfig, show_progress: bool) -> tuple[dict[int, np.ndarray], dict]:
     """Adjusted keypoints (image id -> [K x 2] COLMAP coordinates, full resolution; every keypoint,

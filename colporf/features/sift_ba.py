@@ -35,6 +35,7 @@ from ..colmap.rigs import non_reference_cameras, rig_freedom, scale_fixed
 from ..colmap.workspace import Workspace, registered_ids
 from ..colmap.writer import align_centres, check_finite, native_stderr_to, triangulate
 from ..config import FeatureConfig
+from ..profiling import step
 
 DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
@@ -112,6 +113,7 @@ def match_features(num_pairs: int, conf: FeatureConfig) -> int:
     return int(min(conf.max_features, np.sqrt(conf.match_budget / n), max(conf.match_work / n, MIN_MATCH_FEATURES)))
 
 
+@step("denser SIFT")
 def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
     """``dense``: a database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
@@ -139,7 +141,7 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
                       disable=not show_progress, dynamic_ncols=True):
-            with native_stderr_to(log):
+            with native_stderr_to(log), step("SIFT extraction"):
                 pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
                                           extraction_options=extract, device=pycolmap.Device.cpu)
     except Exception as e:
@@ -156,6 +158,7 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     return dense
 
 
+@step("matching and verification")
 def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
                 show_progress: bool, desc: str = "matching (verified pairs)") -> None:
     """Match and verify ``pairs`` in ``database`` (its keypoints and descriptors), in chunks with a
@@ -242,6 +245,7 @@ def implausible(g: CameraGroup, after: pycolmap.Camera) -> str:
     return ""
 
 
+@step("bundle adjustment")
 def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int,
                   log: Path, free_sensors: set[int] = frozenset()) -> pycolmap.Reconstruction:
     """Global BA of ``rec`` with each camera group's parameters shared and freed as far as its

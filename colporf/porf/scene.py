@@ -17,6 +17,7 @@ from .. import ColporfError, logger
 from ..colmap.cameras import CameraGroup, distortion_turn, turn_rotation
 from ..colmap.colmap_io import ImageStore, Matches, Unprojection, Unprojector, pinhole_params
 from ..colmap.rigs import frame_layout
+from ..profiling import step
 
 
 @dataclass(frozen=True)
@@ -148,6 +149,7 @@ def _f32(a: np.ndarray) -> Tensor:
     return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
 
 
+@step("building the scene")
 def build_scene(rec: pycolmap.Reconstruction, image_ids: list[int], names: list[str], images: ImageStore,
                 matches: Matches, groups: list[CameraGroup], with_distortion: bool,
                 with_tracks: bool = False) -> Scene:

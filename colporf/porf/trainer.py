@@ -17,6 +17,7 @@ from tqdm import tqdm
 from .. import ColporfError, logger
 from ..config import RefineConfig
 from ..geometry import rotation_angle_deg
+from ..profiling import step
 from ..rundir import Interrupted, StopSignals, torch_save
 from .model import PoRFModel
 
@@ -60,6 +61,7 @@ def _save(path: Path, it: int, model: PoRFModel, opt: torch.optim.Optimizer, gen
     torch_save(state, path)
 
 
+@step("training")
 def train(model: PoRFModel, conf: RefineConfig, show_progress: bool = True, checkpoint: Path | None = None,
           stop: StopSignals | None = None) -> TrainResult:
     """Run ``conf.iters`` iterations; raise ColporfError on a non-finite loss (nothing is written).
