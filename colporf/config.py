@@ -56,6 +56,13 @@ class FeatureConfig:
     match_work: float = 1.2e7  # ... and <= match_work / verified pairs, not below 1024: past 1440 pairs (a video
     # matched exhaustively) matching time grows with pairs x features (per pair on 2 cores: 0.21 s at 10k
     # features, 0.11 s at 4.7k); 2.7k for 4500 pairs. DTU scan65, tank and mouse (<= 1231 pairs) stay below both
+    guided: bool = False  # match each verified pair only near the epipolar lines of the fundamental matrix the
+    # user's database verified it with (features/guided.py) instead of every keypoint against every one (COLMAP's
+    # matcher). Opt-in: DTU scan65 at 1600x1200 0.1347 against 0.1359 deg, 384 against 450 s (matching 108 against
+    # 242 s; 2.7x the verified matches, so the BA rounds take longer); at 800x600 no faster, and the gates then chose
+    # the database's own tracks on a 0.4 % held-out difference: 0.161 against 0.129 deg (2026-12-22)
+    guided_band_px: float = 8.0  # half-width of that band, widened to twice the pair's own inliers' 95th-percentile
+    # distance from their lines (up to 32 px; beyond, or without a fundamental matrix, COLMAP's matcher)
     chunk_images: int = 8  # images per extraction call (progress granularity)
     chunk_pairs: int = 64  # image pairs per matching call (progress granularity)
     min_images: int = 3  # a camera group refines its intrinsics only if seen in this many images
@@ -251,7 +258,7 @@ BOUNDS: dict[str, tuple[float, float]] = {  # inclusive ranges; tuples: every el
     "intrinsics.prior": (0, INF), "intrinsics.lr": (0, 1), "intrinsics.start": (0, 0.99),
     "features.max_features": (1, 10**6), "features.peak_threshold": (1e-6, 1), "features.max_image_size": (16, 10**5),
     "features.sift_pixels": (1, INF), "features.match_budget": (1, INF), "features.match_work": (1, INF),
-    "features.chunk_images": (1, 10**6), "features.chunk_pairs": (1, 10**6),
+    "features.chunk_images": (1, 10**6), "features.guided_band_px": (0.5, 32), "features.chunk_pairs": (1, 10**6),
     "features.min_images": (1, INF), "features.min_obs_focal": (0, INF), "features.min_obs_distortion": (0, INF),
     "features.max_rounds": (1, 100), "features.threads": (1, 1024),
     "keypoints.patch": (3, 31), "keypoints.max_offset": (0.1, 16), "keypoints.iters": (1, 1000),

@@ -36,6 +36,7 @@ from ..colmap.workspace import Workspace, registered_ids
 from ..colmap.writer import align_centres, check_finite, native_stderr_to, triangulate
 from ..config import FeatureConfig
 from ..profiling import step
+from .guided import guided_match, workspace_guides
 
 DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
@@ -146,7 +147,7 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
                                           extraction_options=extract, device=pycolmap.Device.cpu)
     except Exception as e:
         raise ColporfError(f"denser feature extraction failed: {e} (see {log.name})") from None
-    match_pairs(ws, dense, todo_pairs, conf, log, show_progress)
+    match_pairs(ws, dense, guided_first(ws, dense, todo_pairs, conf, log, show_progress), conf, log, show_progress)
     db = pycolmap.Database.open(str(dense))
     try:
         n_kp = sum(db.num_keypoints_for_image(i) for i in ws.names if db.exists_keypoints(i))
@@ -180,6 +181,17 @@ def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], con
         raise ColporfError(f"feature matching failed: {e} (see {log.name})") from None
 
 
+def guided_first(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
+                 show_progress: bool, desc: str = "guided matching (verified pairs)") -> list[tuple[int, int]]:
+    """With ``conf.guided``, the ``pairs`` matched and verified near their epipolar lines
+    (:mod:`colporf.features.guided`) in ``database``; the pairs left for COLMAP's matcher."""
+    if not conf.guided or not pairs:
+        return pairs
+    names = {i: ws.rec.images[i].name for i in ws.names}
+    return guided_match(database, pairs, workspace_guides(ws, conf.guided_band_px), names, conf,
+                        ws.root / "pairs.txt", log, show_progress, desc)
+
+
 def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureConfig, log: Path,
                        show_progress: bool) -> Path:
     """``out``: a copy of the denser ``database`` (keypoints with their descriptors) in which the
@@ -187,8 +199,9 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
     decided. Redone whole if an interrupted run left one."""
     tmp = out.with_name(out.name + ".tmp")
     shutil.copyfile(database, tmp)
-    match_pairs(ws, tmp, [(p.image_id1, p.image_id2) for p in ws.heldout], conf, log, show_progress,
-                desc="matching (held-out pairs)")
+    held = [(p.image_id1, p.image_id2) for p in ws.heldout]
+    match_pairs(ws, tmp, guided_first(ws, tmp, held, conf, log, show_progress, "guided matching (held-out pairs)"),
+                conf, log, show_progress, desc="matching (held-out pairs)")
     os.replace(tmp, out)
     return out
 
