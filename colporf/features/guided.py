@@ -56,8 +56,10 @@ def guide(geometry: pycolmap.TwoViewGeometry, x1: np.ndarray, x2: np.ndarray, ba
     """The guide of a pair from its verified ``geometry`` and its inlier matches' keypoints
     ``x1``, ``x2`` (N x 2): None where there is no usable fundamental matrix, or its inliers lie
     so far from their lines that the band would exceed ``MAX_BAND_PX``."""
+    if geometry.config not in WITH_F or geometry.F is None or len(x1) < 8:
+        return None
     F = np.asarray(geometry.F, np.float64)
-    if geometry.config not in WITH_F or not np.isfinite(F).all() or not np.abs(F).max() > 0 or len(x1) < 8:
+    if not np.isfinite(F).all() or not np.abs(F).max() > 0:
         return None
     spread = float(np.quantile(line_distances(F, x1, x2), 0.95))
     band = max(band_px, 2.0 * spread)
@@ -70,7 +72,8 @@ def line_distances(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return np.abs(np.einsum("ij,ij->i", lines, np.c_[x2, np.ones(len(x2))])) / np.hypot(lines[:, 0], lines[:, 1])
 
 
-def _pencil(F: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, band_px: float):
+def _pencil(F: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,
+            band_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Where each first-image keypoint's epipolar line and each second-image keypoint sit in the
     pencil of lines through the second image's epipole: the line's angle (mod pi) and the angle of
     the line through the epipole and the keypoint, the keypoints within ``NEAR_BANDS`` bands of the
@@ -206,13 +209,13 @@ def guided_match(database: Path, pairs: list[tuple[int, int]], guides: dict[tupl
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.random_seed = 0
     rules = pycolmap.FeatureMatchingOptions().sift  # COLMAP's defaults, as its matcher uses them
-    found, guided = 0, 0
+    found = 0
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, conf.threads))
     try:
         for k in tqdm(range(0, len(todo), conf.chunk_pairs), desc=desc, unit="chunk", disable=not show_progress,
                       dynamic_ncols=True):
-            chunk, done = todo[k:k + conf.chunk_pairs], []
+            chunk = todo[k:k + conf.chunk_pairs]
             db = pycolmap.Database.open(str(database))
             try:
                 cache = DescriptorCache(db)
@@ -220,18 +223,16 @@ def guided_match(database: Path, pairs: list[tuple[int, int]], guides: dict[tupl
                     (kp1, d1), (kp2, d2) = cache[a], cache[b]
                     m = band_matches(kp1, kp2, d1, d2, guides[(a, b)], rules.max_ratio, rules.max_distance)
                     db.write_matches(a, b, m)
-                    found, guided = found + len(m), guided + 1
-                    done.append((a, b))
+                    found += len(m)
             finally:
                 db.close()
-            if done:
-                pairs_file.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in done))
-                with native_stderr_to(log):
-                    pycolmap.verify_matches(database, pairs_file, verify)
+            pairs_file.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in chunk))
+            with native_stderr_to(log):
+                pycolmap.verify_matches(database, pairs_file, verify)
     except Exception as e:
         raise ColporfError(f"guided feature matching failed: {e} (see {log.name})") from None
     finally:
         torch.set_num_threads(torch_threads)
     logger.info("guided matching: %d of %d pairs, %d matches before verification; %d pairs left to COLMAP's"
-                " matcher", guided, len(pairs), found, len(left))
+                " matcher", len(todo), len(pairs), found, len(left))
     return left
