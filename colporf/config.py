@@ -59,8 +59,8 @@ class FeatureConfig:
     guided: bool = False  # match each verified pair only near the epipolar lines of the fundamental matrix the
     # user's database verified it with (features/guided.py) instead of every keypoint against every one (COLMAP's
     # matcher). Opt-in: DTU scan65 at 1600x1200 0.1347 against 0.1359 deg, 384 against 450 s (matching 108 against
-    # 242 s; 2.7x the verified matches, so the BA rounds take longer); at 800x600 no faster, and the gates then chose
-    # the database's own tracks on a 0.4 % held-out difference: 0.161 against 0.129 deg (2026-12-22)
+    # 242 s; 2.7x the verified matches, so the BA rounds take longer); at 800x600 no faster and 0.168 against
+    # 0.129 deg (2026-12-22, docs/measurements.md)
     guided_band_px: float = 8.0  # half-width of that band, widened to twice the pair's own inliers' 95th-percentile
     # distance from their lines (up to 32 px; beyond, or without a fundamental matrix, COLMAP's matcher)
     chunk_images: int = 8  # images per extraction call (progress granularity)

@@ -73,6 +73,21 @@ def gate(name: str, new: Evidence, ref: Evidence, stages: dict, first: Evidence 
 
 DENSE_DB = "database_dense.db"  # the feature stage's denser SIFT, in the run's feature folder
 USER_TRACKS = "user_tracks"  # the feature stage on the database's own matches: its stage and folder name
+# The database's own tracks replace the denser ones only where the held-out pairs prefer them by at
+# least this share of their mean, not by any significant difference: where they led by less, the
+# denser tracks were mostly the better ones (DTU scan65, intrinsics given, 800x600: a 0.45 % lead,
+# 0.1416 deg with the own tracks against 0.1273 with the denser; at 1600x1200 a 0.25 % lead, 0.1230
+# against 0.1266, the one case the other way), and where the own tracks served better they led by far
+# more (tank 8.0 %, the plain scene 3.6 % over the input). Mouse's own tracks, 0.17 % ahead, now stay
+# out: held-out 0.7744 against 0.7731 px (2026-12-22, docs/measurements.md)
+USER_TRACKS_MARGIN = 0.01
+
+
+def own_tracks_win(own: np.ndarray, before: np.ndarray) -> bool:
+    """Whether the held-out distances under the own tracks' cameras (``own``) beat those of the
+    result they would replace (``before``, the same matches): significantly, and by at least
+    ``USER_TRACKS_MARGIN`` of the mean."""
+    return significantly_lower(own, before) and bool(own.mean() <= (1.0 - USER_TRACKS_MARGIN) * before.mean())
 CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
               "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
 
@@ -225,8 +240,9 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     Sampson 0.800 px against 0.868 with the denser tracks and 0.947 with the input; the plain
     scene: 0.16 deg against the input's 0.43, which the denser tracks could not show), they
     replace the denser result if the held-out pairs' matches agree significantly better with them
-    (than with the denser result, or with the input where the denser result was refused) and the
-    database's matches pass the sanity bound. Denser first, because where the held-out pairs
+    and by at least ``USER_TRACKS_MARGIN`` (than with the denser result, or with the input where
+    the denser result was refused; :func:`own_tracks_win`) and the database's matches pass the
+    sanity bound. Denser first, because where the held-out pairs
     cannot tell the two apart the denser tracks were the better ones on every scene with ground
     truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
     keypoint adjustment). Without held-out pairs it is not tried: the only other judge, the
@@ -257,7 +273,7 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
             own, ev = ka, ev_ka
         entry["keypoint_adjustment"] = inner["keypoint_adjustment"]
     d = heldout_distances({"input": ws.rec, "before": start, "own_matches": own.rec}, ws.heldout)
-    kept = significantly_lower(d["own_matches"], d["before"]) and ev.sane(ev_in)
+    kept = own_tracks_win(d["own_matches"], d["before"]) and ev.sane(ev_in)
     stages[USER_TRACKS] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout",
                            "heldout_px": float(d["own_matches"].mean()) if len(d["own_matches"]) else None,
                            "heldout": heldout_summary(ws, d), **entry}

@@ -19,7 +19,8 @@ from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
 from colporf.features.evidence import Evidence, evidence, heldout_distances, significantly_lower
 from colporf.features.sift_ba import FeatureResult, adjust, bundle_adjust
-from colporf.refine import USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, refit_all_pairs, user_tracks_stage
+from colporf.refine import (USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, own_tracks_win, refit_all_pairs,
+                            user_tracks_stage)
 
 from conftest import BUNDLED
 
@@ -199,3 +200,12 @@ def test_the_clock_starts_an_optional_step_only_if_it_ends_within_the_budget():
     assert entry["kept"] is False and entry["decided_by"] == "not run: time budget"
     assert entry["expected_s"] == 60.0 and 100.0 <= entry["at_s"] < 110.0
     assert Clock(time.perf_counter() - 1e6, budget=0.0, unit=1e6).allows("refit_all_pairs", stages)  # 0: no budget
+
+
+def test_the_databases_own_tracks_need_a_margin_besides_significance():
+    """A difference the held-out pairs call significant but smaller than USER_TRACKS_MARGIN (DTU
+    scan65: 0.25-0.45 %) leaves the denser tracks; a larger one (tank: 7.8 %) replaces them."""
+    before = np.random.default_rng(0).uniform(0.1, 0.6, 20000)
+    assert significantly_lower(0.995 * before, before) and not own_tracks_win(0.995 * before, before)
+    assert own_tracks_win(0.95 * before, before) is True  # a bool: it goes into report.json
+    assert not own_tracks_win(before, before) and not own_tracks_win(1.05 * before, before)
