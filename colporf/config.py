@@ -58,7 +58,7 @@ class FeatureConfig:
     # features, 0.11 s at 4.7k); 2.7k for 4500 pairs. DTU scan65, tank and mouse (<= 1231 pairs) stay below both
     guided: bool = False  # match each verified pair only near the epipolar lines of the fundamental matrix the
     # user's database verified it with (features/guided.py) instead of every keypoint against every one (COLMAP's
-    # matcher). Opt-in: DTU scan65 at 1600x1200 0.1347 against 0.1359 deg, 384 against 450 s (matching 108 against
+    # matcher). Opt-in: DTU scan65 at 1600x1200 0.1347 against 0.1359 deg, 384 against 450 s (matching 116 against
     # 242 s; 2.7x the verified matches, so the BA rounds take longer); at 800x600 no faster and 0.168 against
     # 0.129 deg (2026-12-22, docs/measurements.md)
     guided_band_px: float = 8.0  # half-width of that band, widened to twice the pair's own inliers' 95th-percentile

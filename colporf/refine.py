@@ -88,6 +88,8 @@ def own_tracks_win(own: np.ndarray, before: np.ndarray) -> bool:
     result they would replace (``before``, the same matches): significantly, and by at least
     ``USER_TRACKS_MARGIN`` of the mean."""
     return significantly_lower(own, before) and bool(own.mean() <= (1.0 - USER_TRACKS_MARGIN) * before.mean())
+
+
 CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart",
               "feature_stage_own_intrinsics": "own"}  # feature-stage candidate -> camera layout
 
