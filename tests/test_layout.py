@@ -37,8 +37,9 @@ def imports(path: Path) -> set[str]:
                 base = ".".join(package[:len(package) - node.level + 1] + ([base] if base else []))
             if base.startswith("colporf"):
                 out.add(base)
-                out.update(f"{base}.{a.name}" for a in node.names if (PACKAGE.parent / f"{base}.{a.name}".replace(
-                    ".", "/")).with_suffix(".py").is_file())
+                for a in node.names:  # ``from .colmap import cameras``: the module itself
+                    if (ROOT / f"{base}.{a.name}".replace(".", "/")).with_suffix(".py").is_file():
+                        out.add(f"{base}.{a.name}")
         elif isinstance(node, ast.Import):
             out.update(a.name for a in node.names if a.name.startswith("colporf"))
     return out
