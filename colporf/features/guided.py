@@ -17,6 +17,10 @@ block. Within the band the rules are COLMAP's (``SiftMatchingOptions``): angular
 distance, maximum distance, ratio test, cross check. A pair without a fundamental matrix, or
 whose own inliers lie too far from its lines, is left to COLMAP's matcher. Either way COLMAP's
 geometric verification follows, as for any match.
+
+Opt-in (``features.guided``): on DTU scan65 it matched in half the time at 1600x1200 with as
+good poses, but at 800x600 its tracks gave worse ones (0.168 against 0.129 deg), though the
+held-out pairs scored both alike (docs/measurements.md, "Guided matching").
 """
 
 from __future__ import annotations
