@@ -10,15 +10,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+import torch
 from conftest import BUNDLED, run_cli
 
 from colporf.features.guided import Guide, band_matches, guide, line_distances
+from colporf.geometry import skew
 
 K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
-
-
-def skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
 def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -36,7 +34,7 @@ def two_views(t: np.ndarray, n: int = 1500, noise: float = 0.3, seed: int = 0):
     inside = (x1[:, 0] > 0) & (x1[:, 0] < 640) & (x1[:, 1] > 0) & (x1[:, 1] < 480) & (x2[:, 0] > 0) & \
         (x2[:, 0] < 640) & (x2[:, 1] > 0) & (x2[:, 1] < 480) & (Y[:, 2] > 0)
     x1, x2 = x1[inside, :2], x2[inside, :2]
-    F = np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K)
+    F = np.linalg.inv(K).T @ skew(torch.from_numpy(t)).numpy() @ R @ np.linalg.inv(K)
     return x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape), F / np.abs(F).max(), rng
 
 
@@ -69,7 +67,7 @@ def scene(t: np.ndarray, seed: int = 0):
 def reference(kp1, kp2, d1, d2, g: Guide, max_ratio=0.8, max_distance=0.7) -> set[tuple[int, int]]:
     """COLMAP's rules over every pair of keypoints, the candidates restricted to the band."""
     lines = np.c_[kp1, np.ones(len(kp1))] @ g.F.T
-    lines /= np.hypot(lines[:, 0], lines[:, 1])[:, None]
+    lines /= np.hypot(lines[:, 0], lines[:, 1])[:, None]  # written out: the reference shares no code with it
     near = np.abs(lines @ np.c_[kp2, np.ones(len(kp2))].T) < g.band_px
     sim = np.where(near, (d1.astype(np.float64) @ d2.astype(np.float64).T) / 512.0**2, -2.0)
 

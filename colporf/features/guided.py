@@ -70,15 +70,21 @@ def guide(geometry: pycolmap.TwoViewGeometry, x1: np.ndarray, x2: np.ndarray, ba
     return Guide(F, band) if band <= MAX_BAND_PX else None
 
 
+def epipolar_lines(F: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """The second image's epipolar line (a, b, c) of each ``x1``, scaled so that a^2 + b^2 = 1:
+    ``lines @ [x2, 1]`` is then a signed distance in px."""
+    lines = np.c_[x1, np.ones(len(x1))] @ F.T
+    return lines / np.hypot(lines[:, 0], lines[:, 1])[:, None]
+
+
 def line_distances(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Distance (px) of each ``x2`` from the epipolar line of its ``x1``."""
-    lines = np.c_[x1, np.ones(len(x1))] @ F.T
-    return np.abs(np.einsum("ij,ij->i", lines, np.c_[x2, np.ones(len(x2))])) / np.hypot(lines[:, 0], lines[:, 1])
+    return np.abs(np.einsum("ij,ij->i", epipolar_lines(F, x1), np.c_[x2, np.ones(len(x2))]))
 
 
-def _pencil(F: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,
+def _pencil(F: np.ndarray, lines: np.ndarray, kp2: np.ndarray,
             band_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Where each first-image keypoint's epipolar line and each second-image keypoint sit in the
+    """Where the epipolar ``lines`` of the first image's keypoints and each second-image keypoint sit in the
     pencil of lines through the second image's epipole: the line's angle (mod pi) and the angle of
     the line through the epipole and the keypoint, the keypoints within ``NEAR_BANDS`` bands of the
     epipole (every line passes close to them: candidates of every line), and the half-width in
@@ -88,7 +94,6 @@ def _pencil(F: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,
         e_xy = kp2.mean(0) - 1e9 * e[:2] / np.linalg.norm(e[:2])
     else:
         e_xy = e[:2] / e[2]
-    lines = np.c_[kp1, np.ones(len(kp1))] @ F.T
     phi1 = np.mod(np.arctan2(lines[:, 0], -lines[:, 1]), math.pi)  # the direction (-b, a) of each line
     v = kp2 - e_xy
     r = np.hypot(v[:, 0], v[:, 1])
@@ -121,13 +126,12 @@ def band_matches(kp1: np.ndarray, kp2: np.ndarray, desc1: np.ndarray, desc2: np.
     n1, n2 = len(kp1), len(kp2)
     if n1 == 0 or n2 == 0:
         return np.zeros((0, 2), np.uint32)
-    phi1, phi2, near, half = _pencil(g.F, kp1, kp2, g.band_px)
+    lines = epipolar_lines(g.F, kp1)
+    phi1, phi2, near, half = _pencil(g.F, lines, kp2, g.band_px)
     order1 = np.argsort(phi1, kind="stable")
     far = np.nonzero(~near)[0]
     far = far[np.argsort(phi2[far], kind="stable")]
     t1, t2, always = phi1[order1], phi2[far], np.nonzero(near)[0]
-    lines = np.c_[kp1, np.ones(len(kp1))] @ g.F.T
-    lines /= np.hypot(lines[:, 0], lines[:, 1])[:, None]
     L, X2 = torch.from_numpy(lines[order1]), torch.from_numpy(np.c_[kp2, np.ones(n2)])
     D1 = torch.from_numpy(desc1[order1].astype(np.float32))
     D2 = torch.from_numpy(desc2.astype(np.float32))
