@@ -6,6 +6,7 @@ camera layout, on synthetic captures rendered by examples/make_scene.py's ray tr
     python benchmarks/scale.py --sizes 1920x1080 --counts 50 --layouts single
     python benchmarks/scale.py --feature-stage --counts 50,100,200  # feature-stage time vs verified pairs
     python benchmarks/scale.py --feature-stage --counts 200 --neighbours 25  # a video matched exhaustively
+    python benchmarks/scale.py --default --sizes 640x480 --counts 1000 --layouts single  # 1000 images (issue 36)
     python benchmarks/scale.py --quick                           # one small capture (seconds)
 
 Captures: N views on two rings around the bundled scene's objects, rendered at 480 px wide and
@@ -20,7 +21,9 @@ perturbed by 1 deg / 1 %.
 Rows (each `colporf refine` is its own process; peak RSS of that process from wait4):
 - default: `--no-feature-stage --iters 60` (loading, scene, joint stage, evidence, triangulation,
   writing): peak RSS against the target 4 GiB + 10 MB per image, and ms per joint iteration;
-- `--feature-stage`: `--iters 1` with the feature stage: its seconds against the verified pairs.
+- `--feature-stage`: `--iters 1` with the feature stage: its seconds against the verified pairs;
+- `--default`: the default `colporf refine` (every stage it runs by default): wall time, peak RSS and
+  what the time budget left out.
 """
 
 from __future__ import annotations
@@ -171,13 +174,15 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
 @click.option("--counts", default="50,100,200", show_default=True)
 @click.option("--layouts", default="single,per-image", show_default=True)
 @click.option("--feature-stage", is_flag=True, help="Time the feature stage (SIFT + BA) instead.")
+@click.option("--default", "default_refine", is_flag=True,
+              help="Time the default `colporf refine` (every stage it runs by default) instead.")
 @click.option("--neighbours", default=NEIGHBOURS, show_default=True, type=click.IntRange(1, None),
               help="Ring neighbours on each side that a view is matched with.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Folder for the temporary captures (deleted afterwards).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
 @click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image.")
-def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours: int, work: Path | None,
-         overrides: tuple[str, ...], quick: bool) -> None:
+def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_refine: bool, neighbours: int,
+         work: Path | None, overrides: tuple[str, ...], quick: bool) -> None:
     if quick:
         sizes, counts, layouts = "640x480", "12", "per-image"
     colporf_bin = str(Path(sys.executable).with_name("colporf"))
@@ -192,7 +197,8 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours:
                     root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders,
                                         min(neighbours, (n - 1) // 2))
                     out = root / "out"
-                    args = ["--iters", "1"] if feature_stage else ["--no-feature-stage", "--iters", "60"]
+                    args = ([] if default_refine else ["--iters", "1"] if feature_stage
+                            else ["--no-feature-stage", "--iters", "60"])
                     args += [a for item in overrides for a in ("--set", item)]
                     code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
                                                   "-o", str(out), "-q", *args])
@@ -210,6 +216,11 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, neighbours:
                     shutil.rmtree(root)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if default_refine:
+        print_table(rows, ["verified pairs", "wall s", "feature stage s", "refit s", "peak RSS GiB", "left out for time"],
+                    lambda r: [r["pairs"], f"{r['wall_s']:.0f}", f"{r['feature_stage_s']:.0f}", f"{r['refit_s']:.0f}",
+                               f"{r['peak_rss_gib']:.2f}", ", ".join(r["not_run_for_time"]) or "nothing"])
+        return
     if feature_stage:
         print_table(rows, ["verified pairs", "feature stage s", "s per pair", "peak RSS GiB"],
                     lambda r: [r["pairs"], f"{r['feature_stage_s']:.1f}", f"{r['feature_stage_s'] / r['pairs']:.3f}",

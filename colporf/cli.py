@@ -104,6 +104,9 @@ def main() -> None:
 @click.option("--no-feature-stage", is_flag=True,
               help="Skip the denser SIFT + bundle adjustment before the joint optimisation (the paper's pipeline).")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--scheduler", metavar="ADDRESS", default="",
+              help="Run SIFT, matching and keypoint adjustment on the workers of this Dask scheduler (e.g."
+                   " tcp://10.0.0.5:8786; needs colporf[cluster]; the output is the same). Default: in this process.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Any setting, e.g. --set render.rays=1024 --set loss.threshold=10.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT_DIR if it exists (only once the new one is complete).")
@@ -113,14 +116,14 @@ def main() -> None:
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging and tracebacks.")
 def refine(sparse_dir: Path, images_dir: Path, out_dir: Path, database: Path | None, preset: str,
            iters: int | None, device: str, pose_model: str, refine_intrinsics: str, refine_rigs: bool,
-           no_epipolar: bool, no_feature_stage: bool, seed: int,
+           no_epipolar: bool, no_feature_stage: bool, seed: int, scheduler: str,
            overrides: tuple[str, ...], overwrite: bool, resume: bool, quiet: bool, verbose: bool) -> None:
     """Refine the model in SPARSE_DIR (images in IMAGES_DIR) into OUT_DIR."""
     setup_logging(quiet, verbose)
 
     def job() -> None:
         conf = confs[preset]()
-        conf.device, conf.seed = device, seed
+        conf.device, conf.seed, conf.scheduler = device, seed, scheduler
         conf.pose.model = pose_model
         conf.intrinsics.mode = refine_intrinsics
         conf.features.refine_rigs = refine_rigs

@@ -164,6 +164,8 @@ class RefineConfig:
     time_budget: float = 1500.0  # seconds from the start: an optional step of the feature stage or the refit
     # starts only if it is expected to end within them (refine.Clock), so a capture of many pairs ends in
     # about 30 min on 2 cores; 0: no budget. The joint stage keeps its iterations.
+    scheduler: str = ""  # a Dask scheduler's address (--scheduler): SIFT, matching and keypoint adjustment run on
+    # its workers (colporf/cluster.py); "": in this process
     pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
     intrinsics: IntrinsicsConfig = dataclasses.field(default_factory=IntrinsicsConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)

@@ -27,6 +27,7 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
+from .cluster import Pool
 from .colmap.cameras import image_observations, invertible_fraction, set_freedom
 from .colmap.colmap_io import (ImageStore, find_database, load_images, model_format, read_matches, read_model,
                                read_verified_pairs)
@@ -134,8 +135,8 @@ class Clock:
 
 
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
-                  show_progress: bool, images: ImageStore, image_ids: list[int],
-                  clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                  show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
+                  pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment: (result, the model the joint stage starts from, its
     evidence). Candidates (:data:`CANDIDATES`): the photos' physical cameras each refined as one;
     where that grouped any cameras, every COLMAP camera on its own; and, where some camera is
@@ -146,7 +147,7 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     (:func:`user_tracks_stage`). The denser database grows in ``folder`` (an interrupted run
     continues it). Every step after the first candidate runs as ``clock`` allows."""
     f, mode = conf.features, conf.intrinsics.mode
-    dense = densify(ws, f, folder / DENSE_DB, log, show_progress) if f.densify else ws.database
+    dense = densify(ws, f, folder / DENSE_DB, log, show_progress, pool) if f.densify else ws.database
     t = time.perf_counter()
     with step("physical cameras"):
         physical = adjust(ws, dense, mode, f, log, show_progress, may_continue=clock.permits)
@@ -175,10 +176,11 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
     start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
     if conf.keypoints.adjust and clock.allows("keypoint_adjustment", stages):
         feat, start, ev_start = keypoint_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
-                                               folder, log, show_progress, images, image_ids, clock)
+                                               folder, log, show_progress, images, image_ids, clock, pool)
     if f.densify and f.user_tracks:
         feat, start, ev_start = user_tracks_stage(ws, conf, feat, start, ev_start, ev_in, CANDIDATES[pick], stages,
-                                                  folder / USER_TRACKS, log, show_progress, images, image_ids, clock)
+                                                  folder / USER_TRACKS, log, show_progress, images, image_ids, clock,
+                                                  pool)
     if conf.featuremetric.adjust and start is not ws.rec:
         feat, start, ev_start = featuremetric_stage(ws, conf, feat, ev_start, ev_in, stages, log, show_progress,
                                                     images, image_ids)
@@ -220,11 +222,11 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
 @step("keypoint adjustment")
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                    ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
-                   show_progress: bool, images: ImageStore, image_ids: list[int],
-                   clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                   show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
+                   pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
     ka, stats = adjusted_features(ws, conf, feat, start, layout, folder, log, show_progress, images, image_ids,
-                                  clock)
+                                  clock, pool)
     ev = evidence(ka.rec, ws, log)
     kept = keypoint_gate(ws, start, ka.rec, ev, ev_start, ev_in, stats, stages)
     return (ka, ka.rec, ev) if kept else (feat, start, ev_start)
@@ -233,8 +235,8 @@ def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start
 @step("database's own matches")
 def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
-                      show_progress: bool, images: ImageStore, image_ids: list[int],
-                      clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                      show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
+                      pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """The feature stage once more on the database's own matches instead of the denser ones: the
     bundle adjustment from the input, with the camera layout the held-out pairs ranked first, then
     keypoint adjustment on those tracks (kept as :func:`keypoint_gate` decides). COLMAP's tracks
@@ -267,7 +269,7 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     if conf.keypoints.adjust:
         folder.mkdir(exist_ok=True)
         ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids,
-                                      clock)
+                                      clock, pool)
         ev_ka = evidence(ka.rec, ws, log)
         inner: dict = {}
         if keypoint_gate(ws, own.rec, ka.rec, ev_ka, ev, ev_in, stats, inner,
@@ -314,7 +316,7 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                      image_ids: list[int], clock: Clock) -> tuple[FeatureResult, dict]:
+                      image_ids: list[int], clock: Clock, pool: Pool | None = None) -> tuple[FeatureResult, dict]:
     """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
     bundle adjustment again on them, continuing from ``start`` (its rounds as ``clock`` permits);
     KA's figures."""
@@ -325,7 +327,7 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     else:
         matches = read_matches(feat.database, image_ids)
         adjusted, stats = adjust_keypoints(matches, read_shapes(feat.database, image_ids), images, image_ids,
-                                           conf.keypoints, show_progress)
+                                           conf.keypoints, show_progress, pool)
         atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
         write_adjusted(feat.database, adjusted_db, adjusted)
     return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
@@ -370,7 +372,8 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
 @step("feature stage")
 def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
                             log: Path, show_progress: bool, images: ImageStore, image_ids: list[int],
-                            clock: Clock) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                            clock: Clock,
+                            pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
     (``feature/result.pkl`` is written last: its presence means the stage is complete), with the
     ``clock``'s unit it measured."""
@@ -392,7 +395,7 @@ def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, 
     run.joint.unlink(missing_ok=True)  # it belongs to a feature stage that is being redone
     run.feature.mkdir(exist_ok=True)
     feat, start, ev_start = feature_stage(ws, conf, ev_in, stages, run.feature, log, show_progress, images, image_ids,
-                                          clock)
+                                          clock, pool)
     model = run.feature / "model"
     shutil.rmtree(model, ignore_errors=True)
     model.mkdir()
@@ -455,7 +458,7 @@ def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, b
 @step("refit on all pairs")
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                    image_ids: list[int], clock: Clock) -> FeatureResult | None:
+                    image_ids: list[int], clock: Clock, pool: Pool | None = None) -> FeatureResult | None:
     """The decided feature stage (``start``, its layout and tracks) fitted again with the held-out
     pairs in too, so the written cameras and points use every pair: holding 10 % out cost
     DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is
@@ -474,10 +477,10 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
         layout = next(CANDIDATES[k] for k, v in stages.items() if v.get("tracks_used"))
         ka = stages.get("keypoint_adjustment", {})
         database = with_heldout_pairs(ws, folder / DENSE_DB, folder / "database_all.db", conf.features, log,
-                                      show_progress)
+                                      show_progress, pool)
     if ka.get("kept"):  # keypoint adjustment is redone on the tracks of all pairs
         adjusted, _ = adjust_keypoints(read_matches(database, image_ids), read_shapes(database, image_ids), images,
-                                       image_ids, conf.keypoints, show_progress)
+                                       image_ids, conf.keypoints, show_progress, pool)
         write_adjusted(database, folder / "database_all_ka.db", adjusted)
         database = folder / "database_all_ka.db"
     refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start,
@@ -573,20 +576,24 @@ def main(conf: RefineConfig, sparse_dir: Path, images_dir: Path, out_dir: Path, 
     check_overlap(out_dir, [sparse_dir, images_dir, database])
     fmt = model_format(sparse_dir)
     rec = read_model(sparse_dir)
-    settings = {k: v for k, v in conf.to_dict().items() if k not in ("checkpoint_every", "time_budget")}
+    # where the work runs and how long it may take change no result: a resume may change them
+    settings = {k: v for k, v in conf.to_dict().items() if k not in ("checkpoint_every", "time_budget", "scheduler")}
     names = [rec.images[i].name for i in rec.reg_image_ids()]
     fp = fingerprint(settings, device.type, sparse_dir, images_dir, database, names)
-    final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
-        conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed, by_default), resume)
+    with Pool(conf.scheduler) as pool:
+        final = produce(out_dir, overwrite, fp, lambda run, stop, resumed: _refine(
+            conf, rec, fmt, images_dir, database, device, run, stop, show_progress, t0, resumed, by_default, pool),
+            resume)
     logger.info("wrote %s", out_dir)
     return final
 
 
 def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_dir: Path, database: Path,
             device: torch.device, run: RunDir, stop: StopSignals, show_progress: bool, t0: float,
-            resumed: bool, budget_by_default: bool) -> pycolmap.Reconstruction:
+            resumed: bool, budget_by_default: bool, pool: Pool) -> pycolmap.Reconstruction:
     """The stages, in the run folder; the complete output in ``run.staging`` (``budget_by_default``:
-    the joint optimisation's budget is the device's default, not the user's)."""
+    the joint optimisation's budget is the device's default, not the user's; the independent steps
+    run on ``pool``)."""
     torch.manual_seed(conf.seed)
     timings: dict[str, float] = {}
     log = run.staging / "colmap.log"
@@ -602,7 +609,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     t = time.perf_counter()
     clock = Clock(t0, conf.time_budget)
     feat, start, ev_start = resumable_feature_stage(ws, conf, ev_in, stages, run, log, show_progress, images,
-                                                    image_ids, clock)
+                                                    image_ids, clock, pool)
     timings["feature_stage"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -632,7 +639,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     if refittable and decided is start and clock.allows("refit_all_pairs", stages):
         t = time.perf_counter()
         refit = refit_all_pairs(ws, conf, feat, start, ev_in, stages, run.feature, log, show_progress, images,
-                                image_ids, clock)
+                                image_ids, clock, pool)
         if refit is not None:
             feat, chosen = refit, refit.rec
         timings["refit_all_pairs"] = time.perf_counter() - t

@@ -7,7 +7,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "colporf"
-SHARED = {"colporf", "colporf.geometry", "colporf.profiling", "colporf.config", "colporf.rundir"}
+SHARED = {"colporf", "colporf.geometry", "colporf.profiling", "colporf.config", "colporf.rundir", "colporf.cluster"}
 # module prefix -> the colporf modules it may import (beyond its own sub-package)
 ALLOWED = {
     "colporf.colmap.": {"colporf", "colporf.geometry", "colporf.profiling"},

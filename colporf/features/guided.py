@@ -40,6 +40,7 @@ from ..colmap.workspace import Workspace
 from ..colmap.writer import native_stderr_to
 from ..config import FeatureConfig
 from ..profiling import step
+from .tasks import matching_options
 
 WITH_F = {pycolmap.TwoViewGeometryConfiguration.CALIBRATED, pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED}
 MAX_BAND_PX = 32.0  # a pair whose own inliers need a wider band is matched whole (COLMAP's matcher)
@@ -214,8 +215,7 @@ def guided_match(database: Path, pairs: list[tuple[int, int]], guides: dict[tupl
     written whole); the pairs left for COLMAP's own matcher (those without a guide)."""
     left = [p for p in pairs if p not in guides]
     todo = [p for p in pairs if p in guides]
-    verify = pycolmap.TwoViewGeometryOptions()
-    verify.ransac.random_seed = 0
+    _, verify = matching_options(conf)  # the verification COLMAP's matcher runs
     rules = pycolmap.FeatureMatchingOptions().sift  # COLMAP's defaults, as its matcher uses them
     found = 0
     torch_threads = torch.get_num_threads()

@@ -45,6 +45,7 @@ from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from .. import logger
+from ..cluster import Pool
 from ..colmap.colmap_io import ImageStore, Matches
 from ..config import KeypointConfig
 from ..profiling import step
@@ -401,12 +402,30 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
     return torch.where(converged[:, None], delta, torch.zeros_like(delta)), converged
 
 
+def adjust_chunk(job: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None],
+                 conf: KeypointConfig) -> tuple[np.ndarray, np.ndarray]:
+    """One sub-problem (whole tracks): its nodes' windows, positions inside them, references (rows
+    of the sub-problem) and relative warps (or None) -> each node's offset (window pixels) and whether
+    it moved. Self-contained, so it can run on a cluster's worker."""
+    windows, xy, reference, warps = job
+    start = torch.from_numpy(xy).float()
+    textured = contrast(windows, start, conf.patch) >= conf.min_contrast
+    desc = Describer(windows, conf, warps)
+    ref = torch.from_numpy(reference)
+    movable = textured & textured[ref] & (ref != torch.arange(len(xy)))
+    with torch.no_grad():
+        delta, ok = solve(desc, start, ref, movable, conf)
+    return delta.double().numpy(), ok.numpy()
+
+
 @step("adjusting keypoints")
 def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, images: ImageStore, image_ids: list[int],
-                     conf: KeypointConfig, show_progress: bool) -> tuple[dict[int, np.ndarray], dict]:
+                     conf: KeypointConfig, show_progress: bool, pool: Pool | None = None
+                     ) -> tuple[dict[int, np.ndarray], dict]:
     """Adjusted keypoints (image id -> [K x 2] COLMAP coordinates, full resolution; every keypoint,
     moved or not) of the images in ``images`` (``image_ids`` order), and KA's figures. ``shapes``
-    (:func:`read_shapes`) turn each window into its reference's frame; None: windows as they are."""
+    (:func:`read_shapes`) turn each window into its reference's frame; None: windows as they are.
+    The sub-problems run here or on ``pool``'s cluster."""
     t0 = time.perf_counter()
     tracks, _ = build_tracks(matches, image_ids)
     all_kp, base = _flat([matches.keypoints.get(i, np.zeros((0, 2))) for i in image_ids])
@@ -427,18 +446,13 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
         if last + 1 - begin >= per_chunk or last + 1 == len(uv):
             chunks.append((begin, last + 1))
             begin = last + 1
-    for begin, end in tqdm(chunks, desc="keypoint adjustment", unit="chunk", disable=not show_progress,
-                           dynamic_ncols=True):
-        sl = slice(begin, end)
-        start = torch.from_numpy(xy[sl]).float()
-        textured = contrast(windows[sl], start, conf.patch) >= conf.min_contrast
-        desc = Describer(windows[sl], conf, None if warps is None else warps[sl])
-        ref = torch.from_numpy(tracks.reference[sl] - begin)
-        movable = textured & textured[ref] & (ref != torch.arange(end - begin))
-        with torch.no_grad():
-            delta, ok = solve(desc, start, ref, movable, conf)
-        offsets[sl] = delta.double().numpy() * images.scale[tracks.image[sl]]
-        moved[sl] = ok.numpy()
+    load = (lambda c: (windows[c[0]:c[1]], xy[c[0]:c[1]], tracks.reference[c[0]:c[1]] - c[0],
+                       None if warps is None else warps[c[0]:c[1]]))
+    for k, (delta, ok) in (pool or Pool()).map(adjust_chunk, chunks, conf, load=load, desc="keypoint adjustment",
+                                               show_progress=show_progress):
+        sl = slice(*chunks[k])
+        offsets[sl] = delta * images.scale[tracks.image[sl]]
+        moved[sl] = ok
     adjusted = all_kp.copy()
     adjusted[rows[moved]] += offsets[moved]
     out = {i: adjusted[b:b + len(matches.keypoints[i])] for i, b in zip(image_ids, base) if i in matches.keypoints}

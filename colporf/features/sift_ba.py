@@ -34,9 +34,12 @@ from ..colmap.cameras import (WITH_K2, CameraGroup, apart_groups, apply_groups, 
 from ..colmap.rigs import non_reference_cameras, rig_freedom, scale_fixed
 from ..colmap.workspace import Workspace, registered_ids
 from ..colmap.writer import align_centres, check_finite, native_stderr_to, triangulate
+from ..cluster import Pool
 from ..config import FeatureConfig
 from ..profiling import step
 from .guided import guided_match, workspace_guides
+from .tasks import (empty_copy, extract_task, extraction_options, match_task, matching_options, skeleton,
+                    write_features, write_pairs)
 
 DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
@@ -59,13 +62,7 @@ def dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
     verified geometry: what a stop between COLMAP's two writes can leave."""
     if not dense.is_file():
         tmp = dense.with_name(dense.name + ".tmp")
-        shutil.copyfile(ws.database, tmp)
-        db = pycolmap.Database.open(str(tmp))
-        try:
-            for clear in (db.clear_two_view_geometries, db.clear_matches, db.clear_descriptors, db.clear_keypoints):
-                clear()
-        finally:
-            db.close()
+        empty_copy(ws.database, tmp)
         os.replace(tmp, dense)
     db = pycolmap.Database.open(str(dense))
     half = [i for i in ws.names if db.exists_keypoints(i) and not db.exists_descriptors(i)]
@@ -115,11 +112,12 @@ def match_features(num_pairs: int, conf: FeatureConfig) -> int:
 
 
 @step("denser SIFT")
-def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool) -> Path:
+def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool,
+            pool: Pool | None = None) -> Path:
     """``dense``: a database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
-    Extraction and matching run in chunks, for progress with a time estimate; what ``dense``
-    already holds (left by an interrupted run) is not done again."""
+    Extraction and matching run in chunks, for progress with a time estimate, here or on ``pool``'s
+    cluster; what ``dense`` already holds (left by an interrupted run) is not done again."""
     db = dense_database(ws, dense)
     try:
         todo_images = [i for i in registered_ids(ws.rec) if not db.exists_keypoints(i)]
@@ -130,24 +128,30 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     if len(todo_images) < len(ws.names) or len(todo_pairs) < len(pairs):
         logger.info("denser SIFT: resuming with %d of %d images and %d of %d pairs left", len(todo_images),
                     len(ws.names), len(todo_pairs), len(pairs))
-    extract = pycolmap.FeatureExtractionOptions()
-    extract.use_gpu, extract.num_threads = False, conf.threads
     cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in registered_ids(ws.rec)]
-    extract.max_image_size = size = sift_image_size([(c.width, c.height) for c in cams], conf)
+    size = sift_image_size([(c.width, c.height) for c in cams], conf)
     n_features = match_features(len(pairs), conf)
-    extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
     logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
                 size, len(pairs))
     names = [ws.rec.images[i].name for i in todo_images]
+    chunks = [names[k:k + conf.chunk_images] for k in range(0, len(names), conf.chunk_images)]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
-        for k in tqdm(range(0, len(names), conf.chunk_images), desc="SIFT extraction", unit="chunk",
-                      disable=not show_progress, dynamic_ncols=True):
-            with native_stderr_to(log), step("SIFT extraction"):
-                pycolmap.extract_features(dense, ws.images, image_names=names[k:k + conf.chunk_images],
-                                          extraction_options=extract, device=pycolmap.Device.cpu)
+        with step("SIFT extraction"):
+            if pool is None or pool.client is None:
+                extract = extraction_options(conf, size, n_features)
+                for _ in (pool or Pool()).map(lambda chunk: _extract_here(dense, ws.images, chunk, extract, log),
+                                              chunks, desc="SIFT extraction", show_progress=show_progress):
+                    pass
+            else:
+                ids = {ws.rec.images[i].name: i for i in todo_images}
+                for _, found in pool.map(extract_task, chunks, conf, size, n_features, desc="SIFT extraction",
+                                         load=lambda chunk: {n: (ws.images / n).read_bytes() for n in chunk},
+                                         show_progress=show_progress):
+                    _write(dense, lambda db: write_features(db, ids, found))
     except Exception as e:
         raise ColporfError(f"denser feature extraction failed: {e} (see {log.name})") from None
-    match_pairs(ws, dense, guided_first(ws, dense, todo_pairs, conf, log, show_progress), conf, log, show_progress)
+    match_pairs(ws, dense, guided_first(ws, dense, todo_pairs, conf, log, show_progress), conf, log, show_progress,
+                pool=pool)
     db = pycolmap.Database.open(str(dense))
     try:
         n_kp = sum(db.num_keypoints_for_image(i) for i in ws.names if db.exists_keypoints(i))
@@ -159,26 +163,57 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     return dense
 
 
+def _extract_here(dense: Path, images: Path, names: list[str], extract: pycolmap.FeatureExtractionOptions,
+                  log: Path) -> None:
+    with native_stderr_to(log):
+        pycolmap.extract_features(dense, images, image_names=names, extraction_options=extract,
+                                  device=pycolmap.Device.cpu)
+
+
+def _write(database: Path, write: Callable[[pycolmap.Database], None]) -> None:
+    db = pycolmap.Database.open(str(database))
+    try:
+        write(db)
+    finally:
+        db.close()
+
+
 @step("matching and verification")
 def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
-                show_progress: bool, desc: str = "matching (verified pairs)") -> None:
+                show_progress: bool, desc: str = "matching (verified pairs)", pool: Pool | None = None) -> None:
     """Match and verify ``pairs`` in ``database`` (its keypoints and descriptors), in chunks with a
-    progress bar."""
-    match, verify = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
-    match.use_gpu, match.num_threads = False, conf.threads
-    verify.ransac.random_seed = 0
+    progress bar, here or on ``pool``'s cluster (each task sent the features of its pairs' images)."""
+    chunks = [pairs[k:k + conf.chunk_pairs] for k in range(0, len(pairs), conf.chunk_pairs)]
     try:
-        for k in tqdm(range(0, len(pairs), conf.chunk_pairs), desc=desc, unit="chunk", disable=not show_progress,
-                      dynamic_ncols=True):
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(ws.root / "pairs.txt")
-            (ws.root / "pairs.txt").write_text("".join(
-                f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in pairs[k:k + conf.chunk_pairs]))
-            with native_stderr_to(log):
-                pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
-                                           verification_options=verify, device=pycolmap.Device.cpu)
+        if pool is None or pool.client is None:
+            match, verify = matching_options(conf)
+            for _ in (pool or Pool()).map(lambda chunk: _match_here(ws, database, chunk, match, verify, log), chunks,
+                                          desc=desc, show_progress=show_progress):
+                pass
+            return
+
+        def load(chunk: list[tuple[int, int]]) -> tuple[list[tuple[int, int]], dict]:
+            db = pycolmap.Database.open(str(database))
+            try:
+                return chunk, {i: (db.read_keypoints(i), db.read_descriptors(i)) for i in sorted({*sum(chunk, ())})}
+            finally:
+                db.close()
+
+        base = pool.share(skeleton(ws.database))
+        for _, results in pool.map(match_task, chunks, base, conf, load=load, desc=desc, show_progress=show_progress):
+            _write(database, lambda db: write_pairs(db, results))
     except Exception as e:
         raise ColporfError(f"feature matching failed: {e} (see {log.name})") from None
+
+
+def _match_here(ws: Workspace, database: Path, chunk: list[tuple[int, int]], match: pycolmap.FeatureMatchingOptions,
+                verify: pycolmap.TwoViewGeometryOptions, log: Path) -> None:
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(ws.root / "pairs.txt")
+    (ws.root / "pairs.txt").write_text("".join(f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in chunk))
+    with native_stderr_to(log):
+        pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
+                                   verification_options=verify, device=pycolmap.Device.cpu)
 
 
 def guided_first(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
@@ -193,7 +228,7 @@ def guided_first(ws: Workspace, database: Path, pairs: list[tuple[int, int]], co
 
 
 def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureConfig, log: Path,
-                       show_progress: bool) -> Path:
+                       show_progress: bool, pool: Pool | None = None) -> Path:
     """``out``: a copy of the denser ``database`` (keypoints with their descriptors) in which the
     held-out pairs are matched and verified too, for the refit on all pairs once every stage is
     decided. Redone whole if an interrupted run left one."""
@@ -201,7 +236,7 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
     shutil.copyfile(database, tmp)
     held = [(p.image_id1, p.image_id2) for p in ws.heldout]
     match_pairs(ws, tmp, guided_first(ws, tmp, held, conf, log, show_progress, "guided matching (held-out pairs)"),
-                conf, log, show_progress, desc="matching (held-out pairs)")
+                conf, log, show_progress, desc="matching (held-out pairs)", pool=pool)
     os.replace(tmp, out)
     return out
 
