@@ -63,15 +63,20 @@ class Pool:
         logger.info("Dask: %d workers (%d threads) at %s", len(found), self.threads, address)
 
     @property
+    def remote(self) -> bool:
+        """Whether tasks run on a cluster (their inputs and outputs then cross the network)."""
+        return self.client is not None
+
+    @property
     def threads(self) -> int:
         """Tasks the cluster runs at once (1 here)."""
-        if self.client is None:
+        if not self.remote:
             return 1
         return max(1, sum(w["nthreads"] for w in self.client.scheduler_info()["workers"].values()))
 
     def share(self, value: Any) -> Any:
         """``value`` as an argument every task reads (sent to each worker once, not with each task)."""
-        return value if self.client is None else self.client.scatter(value, broadcast=True, hash=False)
+        return self.client.scatter(value, broadcast=True, hash=False) if self.remote else value
 
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *shared: Any, load: Callable[[Any], Any] | None = None,
             desc: str = "", show_progress: bool = False, unit: str = "chunk") -> Iterator[tuple[int, Any]]:
@@ -82,7 +87,7 @@ class Pool:
         load = load or (lambda item: item)
         bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not show_progress, dynamic_ncols=True)
         try:
-            if self.client is None:
+            if not self.remote:
                 for i, item in enumerate(items):
                     yield i, fn(load(item), *shared)
                     bar.update()
@@ -119,6 +124,9 @@ class Pool:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+HERE = Pool()  # the default: every task in this process
 
 
 def _reason(e: BaseException) -> str:

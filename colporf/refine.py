@@ -27,7 +27,7 @@ import pycolmap
 import torch
 
 from . import ColporfError, logger
-from .cluster import Pool
+from .cluster import HERE, Pool
 from .colmap.cameras import image_observations, invertible_fraction, set_freedom
 from .colmap.colmap_io import (ImageStore, find_database, load_images, model_format, read_matches, read_model,
                                read_verified_pairs)
@@ -136,7 +136,7 @@ class Clock:
 
 def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, folder: Path, log: Path,
                   show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
-                  pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                  pool: Pool = HERE) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Denser SIFT + bundle adjustment: (result, the model the joint stage starts from, its
     evidence). Candidates (:data:`CANDIDATES`): the photos' physical cameras each refined as one;
     where that grouped any cameras, every COLMAP camera on its own; and, where some camera is
@@ -223,7 +223,7 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
 def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                    ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
                    show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
-                   pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                   pool: Pool = HERE) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """Keypoint adjustment (:func:`adjusted_features`), kept as :func:`keypoint_gate` decides."""
     ka, stats = adjusted_features(ws, conf, feat, start, layout, folder, log, show_progress, images, image_ids,
                                   clock, pool)
@@ -236,7 +236,7 @@ def keypoint_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start
 def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       ev_start: Evidence, ev_in: Evidence, layout: str, stages: dict, folder: Path, log: Path,
                       show_progress: bool, images: ImageStore, image_ids: list[int], clock: Clock,
-                      pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                      pool: Pool = HERE) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """The feature stage once more on the database's own matches instead of the denser ones: the
     bundle adjustment from the input, with the camera layout the held-out pairs ranked first, then
     keypoint adjustment on those tracks (kept as :func:`keypoint_gate` decides). COLMAP's tracks
@@ -316,7 +316,7 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
 
 def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                       layout: str, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                      image_ids: list[int], clock: Clock, pool: Pool | None = None) -> tuple[FeatureResult, dict]:
+                      image_ids: list[int], clock: Clock, pool: Pool = HERE) -> tuple[FeatureResult, dict]:
     """The feature stage's tracks with adjusted keypoints (``folder/database_ka.db``), and its
     bundle adjustment again on them, continuing from ``start`` (its rounds as ``clock`` permits);
     KA's figures."""
@@ -372,8 +372,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
 @step("feature stage")
 def resumable_feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: dict, run: RunDir,
                             log: Path, show_progress: bool, images: ImageStore, image_ids: list[int],
-                            clock: Clock,
-                            pool: Pool | None = None) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
+                            clock: Clock, pool: Pool = HERE) -> tuple[FeatureResult, pycolmap.Reconstruction, Evidence]:
     """:func:`feature_stage`, or its result as a run of the same inputs and settings saved it
     (``feature/result.pkl`` is written last: its presence means the stage is complete), with the
     ``clock``'s unit it measured."""
@@ -458,7 +457,7 @@ def joint_not_run(ws: Workspace, start: pycolmap.Reconstruction, stages: dict, b
 @step("refit on all pairs")
 def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, start: pycolmap.Reconstruction,
                     ev_in: Evidence, stages: dict, folder: Path, log: Path, show_progress: bool, images: ImageStore,
-                    image_ids: list[int], clock: Clock, pool: Pool | None = None) -> FeatureResult | None:
+                    image_ids: list[int], clock: Clock, pool: Pool = HERE) -> FeatureResult | None:
     """The decided feature stage (``start``, its layout and tracks) fitted again with the held-out
     pairs in too, so the written cameras and points use every pair: holding 10 % out cost
     DTU scan65 0.011 deg (0.173 against 0.162 with every pair fitted from the start). Nothing is

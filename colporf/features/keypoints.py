@@ -45,7 +45,7 @@ from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from .. import logger
-from ..cluster import Pool
+from ..cluster import HERE, Pool
 from ..colmap.colmap_io import ImageStore, Matches
 from ..config import KeypointConfig
 from ..profiling import step
@@ -420,7 +420,7 @@ def adjust_chunk(job: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | Non
 
 @step("adjusting keypoints")
 def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, images: ImageStore, image_ids: list[int],
-                     conf: KeypointConfig, show_progress: bool, pool: Pool | None = None
+                     conf: KeypointConfig, show_progress: bool, pool: Pool = HERE
                      ) -> tuple[dict[int, np.ndarray], dict]:
     """Adjusted keypoints (image id -> [K x 2] COLMAP coordinates, full resolution; every keypoint,
     moved or not) of the images in ``images`` (``image_ids`` order), and KA's figures. ``shapes``
@@ -448,8 +448,8 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
             begin = last + 1
     load = (lambda c: (windows[c[0]:c[1]], xy[c[0]:c[1]], tracks.reference[c[0]:c[1]] - c[0],
                        None if warps is None else warps[c[0]:c[1]]))
-    for k, (delta, ok) in (pool or Pool()).map(adjust_chunk, chunks, conf, load=load, desc="keypoint adjustment",
-                                               show_progress=show_progress):
+    for k, (delta, ok) in pool.map(adjust_chunk, chunks, conf, load=load, desc="keypoint adjustment",
+                                   show_progress=show_progress):
         sl = slice(*chunks[k])
         offsets[sl] = delta * images.scale[tracks.image[sl]]
         moved[sl] = ok

@@ -34,7 +34,7 @@ from ..colmap.cameras import (WITH_K2, CameraGroup, apart_groups, apply_groups, 
 from ..colmap.rigs import non_reference_cameras, rig_freedom, scale_fixed
 from ..colmap.workspace import Workspace, registered_ids
 from ..colmap.writer import align_centres, check_finite, native_stderr_to, triangulate
-from ..cluster import Pool
+from ..cluster import HERE, Pool
 from ..config import FeatureConfig
 from ..profiling import step
 from .guided import guided_match, workspace_guides
@@ -113,7 +113,7 @@ def match_features(num_pairs: int, conf: FeatureConfig) -> int:
 
 @step("denser SIFT")
 def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_progress: bool,
-            pool: Pool | None = None) -> Path:
+            pool: Pool = HERE) -> Path:
     """``dense``: a database with denser SIFT features of the registered images, matched and
     verified on the pairs the user's database verified (so its cost grows with those pairs).
     Extraction and matching run in chunks, for progress with a time estimate, here or on ``pool``'s
@@ -137,10 +137,10 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     chunks = [names[k:k + conf.chunk_images] for k in range(0, len(names), conf.chunk_images)]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         with step("SIFT extraction"):
-            if pool is None or pool.client is None:
+            if not pool.remote:
                 extract = extraction_options(conf, size, n_features)
-                for _ in (pool or Pool()).map(lambda chunk: _extract_here(dense, ws.images, chunk, extract, log),
-                                              chunks, desc="SIFT extraction", show_progress=show_progress):
+                for _ in pool.map(lambda chunk: _extract_here(dense, ws.images, chunk, extract, log), chunks,
+                                  desc="SIFT extraction", show_progress=show_progress):
                     pass
             else:
                 ids = {ws.rec.images[i].name: i for i in todo_images}
@@ -180,15 +180,15 @@ def _write(database: Path, write: Callable[[pycolmap.Database], None]) -> None:
 
 @step("matching and verification")
 def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,
-                show_progress: bool, desc: str = "matching (verified pairs)", pool: Pool | None = None) -> None:
+                show_progress: bool, desc: str = "matching (verified pairs)", pool: Pool = HERE) -> None:
     """Match and verify ``pairs`` in ``database`` (its keypoints and descriptors), in chunks with a
     progress bar, here or on ``pool``'s cluster (each task sent the features of its pairs' images)."""
     chunks = [pairs[k:k + conf.chunk_pairs] for k in range(0, len(pairs), conf.chunk_pairs)]
     try:
-        if pool is None or pool.client is None:
+        if not pool.remote:
             match, verify = matching_options(conf)
-            for _ in (pool or Pool()).map(lambda chunk: _match_here(ws, database, chunk, match, verify, log), chunks,
-                                          desc=desc, show_progress=show_progress):
+            for _ in pool.map(lambda chunk: _match_here(ws, database, chunk, match, verify, log), chunks, desc=desc,
+                              show_progress=show_progress):
                 pass
             return
 
@@ -228,7 +228,7 @@ def guided_first(ws: Workspace, database: Path, pairs: list[tuple[int, int]], co
 
 
 def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureConfig, log: Path,
-                       show_progress: bool, pool: Pool | None = None) -> Path:
+                       show_progress: bool, pool: Pool = HERE) -> Path:
     """``out``: a copy of the denser ``database`` (keypoints with their descriptors) in which the
     held-out pairs are matched and verified too, for the refit on all pairs once every stage is
     decided. Redone whole if an interrupted run left one."""
