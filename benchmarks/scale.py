@@ -47,7 +47,7 @@ ms = make_scene()
 import colporf  # noqa: E402,F401  (system zlib before pycolmap)
 import pycolmap  # noqa: E402
 
-from colporf.evaluate import perturb  # noqa: E402
+from colporf.evaluate import evaluate_paths, perturb  # noqa: E402
 from timing import timed  # noqa: E402
 
 RENDER_W = 480  # rendering width; images are upsampled from it
@@ -169,6 +169,13 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
     return root
 
 
+MODES = {  # what a row's `colporf refine` runs
+    "memory": ["--no-feature-stage", "--iters", "60"],
+    "feature-stage": ["--iters", "1"],
+    "default": [],
+}
+
+
 @click.command()
 @click.option("--sizes", default="1920x1080,4032x3024", show_default=True)
 @click.option("--counts", default="50,100,200", show_default=True)
@@ -180,15 +187,17 @@ def make_capture(root: Path, n: int, size: tuple[int, int], layout: str, renders
               help="Ring neighbours on each side that a view is matched with.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Folder for the temporary captures (deleted afterwards).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
-@click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image.")
+@click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image; the memory and"
+              " the default rows.")
 def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_refine: bool, neighbours: int,
          work: Path | None, overrides: tuple[str, ...], quick: bool) -> None:
+    modes = ["default" if default_refine else "feature-stage" if feature_stage else "memory"]
     if quick:
-        sizes, counts, layouts = "640x480", "12", "per-image"
+        sizes, counts, layouts, modes = "640x480", "12", "per-image", ["memory", "default"]
     colporf_bin = str(Path(sys.executable).with_name("colporf"))
     tmp = Path(tempfile.mkdtemp(prefix="colporf-scale-", dir=work))
     renders: dict = {}
-    rows = []
+    rows: dict[str, list[dict]] = {m: [] for m in modes}
     try:
         for size in sizes.split(","):
             w, h = map(int, size.split("x"))
@@ -196,39 +205,53 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_ref
                 for layout in layouts.split(","):
                     root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders,
                                         min(neighbours, (n - 1) // 2))
-                    out = root / "out"
-                    args = ([] if default_refine else ["--iters", "1"] if feature_stage
-                            else ["--no-feature-stage", "--iters", "60"])
-                    args += [a for item in overrides for a in ("--set", item)]
-                    code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"),
-                                                  "-o", str(out), "-q", *args])
-                    row = {"size": size, "images": n, "layout": layout, "exit": code, "wall_s": wall, "peak_rss_gib": rss,
-                           "target_gib": 4 + 0.01 * n, "error": err.strip().splitlines()[-1] if code and err.strip() else ""}
-                    if code == 0:
-                        rep = json.loads((out / "report.json").read_text())
-                        t = rep["timings_s"]
-                        row.update(ms_per_iter=t["per_iteration_ms"], feature_stage_s=t.get("feature_stage", 0.0),
-                                   pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"],
-                                   refit_s=t.get("refit_all_pairs", 0.0),
-                                   not_run_for_time=rep["summary"]["not_run_for_time"], line=rep["summary"]["line"])
-                    rows.append(row)
-                    print(json.dumps(row), flush=True)
+                    for mode in modes:
+                        row = run(colporf_bin, root, MODES[mode] + [a for item in overrides for a in ("--set", item)])
+                        rows[mode].append({"size": size, "images": n, "layout": layout, "mode": mode, **row})
+                        print(json.dumps(rows[mode][-1]), flush=True)
                     shutil.rmtree(root)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    if default_refine:
-        print_table(rows, ["verified pairs", "wall s", "feature stage s", "refit s", "peak RSS GiB", "left out for time"],
-                    lambda r: [r["pairs"], f"{r['wall_s']:.0f}", f"{r['feature_stage_s']:.0f}", f"{r['refit_s']:.0f}",
-                               f"{r['peak_rss_gib']:.2f}", ", ".join(r["not_run_for_time"]) or "nothing"])
-        return
-    if feature_stage:
-        print_table(rows, ["verified pairs", "feature stage s", "s per pair", "peak RSS GiB"],
-                    lambda r: [r["pairs"], f"{r['feature_stage_s']:.1f}", f"{r['feature_stage_s'] / r['pairs']:.3f}",
-                               f"{r['peak_rss_gib']:.2f}"])
-        return
-    print_table(rows, ["peak RSS GiB", "target GiB", "joint ms/iter", "load s", "wall s"],
-                lambda r: [f"{r['peak_rss_gib']:.2f}", f"{r['target_gib']:.2f}", f"{r['ms_per_iter']:.0f}",
-                           f"{r['check_and_load_s']:.1f}", f"{r['wall_s']:.0f}"])
+    for mode, found in rows.items():
+        TABLES[mode](found)
+
+
+def run(colporf_bin: str, root: Path, args: list[str]) -> dict:
+    """One `colporf refine` of the capture in ``root`` with ``args``: its figures."""
+    out = root / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    n = len(list((root / "images").iterdir()))
+    code, wall, rss, err = timed([colporf_bin, "refine", str(root / "sparse" / "0"), str(root / "images"), "-o",
+                                  str(out), "-q", *args])
+    row = {"exit": code, "wall_s": wall, "peak_rss_gib": rss, "target_gib": 4 + 0.01 * n,
+           "error": err.strip().splitlines()[-1] if code and err.strip() else ""}
+    if code == 0:
+        rep = json.loads((out / "report.json").read_text())
+        t = rep["timings_s"]
+        row.update(ms_per_iter=t["per_iteration_ms"], feature_stage_s=t.get("feature_stage", 0.0),
+                   pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"],
+                   refit_s=t.get("refit_all_pairs", 0.0), not_run_for_time=rep["summary"]["not_run_for_time"],
+                   line=rep["summary"]["line"], rotation_deg=[evaluate_paths(m, root / "gt")["rotation_deg"]["mean"]
+                                                               for m in (root / "sparse" / "0", out)])
+    return row
+
+
+TABLES: dict[str, Callable[[list[dict]], None]] = {
+    "memory": lambda rows: print_table(
+        rows, ["peak RSS GiB", "target GiB", "joint ms/iter", "load s", "wall s"],
+        lambda r: [f"{r['peak_rss_gib']:.2f}", f"{r['target_gib']:.2f}", f"{r['ms_per_iter']:.0f}",
+                   f"{r['check_and_load_s']:.1f}", f"{r['wall_s']:.0f}"]),
+    "feature-stage": lambda rows: print_table(
+        rows, ["verified pairs", "feature stage s", "s per pair", "peak RSS GiB"],
+        lambda r: [r["pairs"], f"{r['feature_stage_s']:.1f}", f"{r['feature_stage_s'] / r['pairs']:.3f}",
+                   f"{r['peak_rss_gib']:.2f}"]),
+    "default": lambda rows: print_table(
+        rows, ["verified pairs", "wall s", "feature stage s", "refit s", "peak RSS GiB", "left out for time",
+               "rotation error deg (start -> out)"],
+        lambda r: [r["pairs"], f"{r['wall_s']:.0f}", f"{r['feature_stage_s']:.0f}", f"{r['refit_s']:.0f}",
+                   f"{r['peak_rss_gib']:.2f}", ", ".join(r["not_run_for_time"]) or "nothing",
+                   "{:.4f} -> {:.4f}".format(*r["rotation_deg"])]),
+}
 
 
 def print_table(rows: list[dict], columns: list[str], cells: Callable[[dict], list]) -> None:
