@@ -48,7 +48,8 @@ class IntrinsicsConfig:
 class FeatureConfig:
     densify: bool = True  # re-extract denser SIFT (private workspace) and match it on the verified pairs
     max_features: int = 20000  # SIFT features per image when densifying (COLMAP default: 8192)
-    peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067)
+    peak_threshold: float = 0.002  # SIFT peak threshold when densifying (COLMAP default: 0.0067), raised where the
+    # images hold more features than the cap below allows (features/sift_ba.py: peak_threshold)
     max_image_size: int = 2400  # SIFT runs on images downscaled to this longest side (COLMAP: 3200)
     sift_pixels: float = 2e8  # max_image_size is lowered (not below 1024) until the images' pixels at that size
     # sum to at most this: extraction time grows with them (96 photos of 12 MP: 1666 px; DTU, tank, mouse: below)

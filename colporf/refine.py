@@ -343,10 +343,12 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict,
                   label: str = "keypoint adjustment", name: str = "keypoint_adjustment") -> bool:
-    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs' matches agree better with
-    them than with ``start`` (a lower mean: a tie keeps ``start``, unlike the joint stage's gate;
-    significantly better where ``start`` is the input) and the database's matches pass the sanity
-    bound. Moving keypoints lowers the reprojection error of the moved keypoints by construction,
+    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs' matches agree
+    significantly better with them than with ``start`` (a lead within the noise is a tie, and a tie
+    keeps ``start``, unlike the joint stage's gate) and the database's matches pass the sanity
+    bound. Significantly, not merely a lower mean, since 2026-12-22: on DTU scan65 at 1600x1200
+    keypoint adjustment led by 0.00005 px (0.02 %) and cost 0.0135 deg (0.1289 against 0.1154);
+    at 800x600 it led by 0.0018 px and gained. Moving keypoints lowers the reprojection error of the moved keypoints by construction,
     so that error cannot decide. The sign of the held-out difference agreed with the sign of the
     rotation error's change in 23 of 29 benchmark runs with ground truth (descriptors and settings
     varied on DTU scan65, the plain and the bundled scene); of the others, two were gains it would
@@ -358,8 +360,7 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
     if len(d["with"]) < 2:
         kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
     else:
-        lower = significantly_lower if start is ws.rec else lambda a, b: bool(a.mean() < b.mean())
-        kept, decided_by = lower(d["with"], d["without"]) and ev.sane(ev_in), "heldout"
+        kept, decided_by = significantly_lower(d["with"], d["without"]) and ev.sane(ev_in), "heldout"
     stages[name] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by, "heldout": held}
     (logger.info if kept else logger.warning)(
         "%s %s: the held-out pairs' matches give %s px with it, %s px without; the database's matches %.3f px,"

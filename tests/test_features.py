@@ -101,6 +101,25 @@ def test_the_pixel_budget_reaches_the_extraction(tmp_path: Path, monkeypatch: py
     assert n_kp[1] < 0.6 * n_kp[0]
 
 
+def test_the_peak_threshold_is_raised_until_the_features_fit_the_cap():
+    """Past the cap COLMAP drops the finest octaves; the threshold search keeps the count below it
+    instead: the base where it fits (one extraction), else the lowest threshold found within
+    ``PEAK_FILL`` of the cap, in at most ``PEAK_STEPS`` more extractions."""
+    calls: list[float] = []
+
+    def dtu_like(t: float) -> float:  # DTU 1600x1200: 30.2k features at 0.002, 23.0k at 0.004, 8.9k at 0.0067
+        calls.append(t)
+        return float(np.interp(np.log(t), np.log([0.002, 0.004, 0.0067, 0.05]), [30223, 22991, 8911, 100]))
+
+    assert sift_ba.peak_threshold(dtu_like, 0.002, 40000) == 0.002 and len(calls) == 1
+    calls.clear()
+    t = sift_ba.peak_threshold(dtu_like, 0.002, 11952)
+    target = sift_ba.PEAK_FILL * 11952
+    print(f"threshold {t:.5f}: {dtu_like(t):.0f} features, {len(calls) - 1} extractions")
+    assert 0.85 * target <= dtu_like(t) <= target and len(calls) - 1 <= 1 + sift_ba.PEAK_STEPS
+    assert sift_ba.peak_threshold(lambda t: 1e6, 0.002, 1000) == sift_ba.MAX_PEAK_THRESHOLD
+
+
 def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_path: Path):
     rec = pycolmap.Reconstruction(str(BUNDLED / "sparse" / "0"))
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws")

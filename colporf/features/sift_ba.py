@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import shutil
 import sqlite3
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +100,60 @@ def sift_image_size(sizes: list[tuple[int, int]], conf: FeatureConfig) -> int:
     return lo
 
 
+MAX_PEAK_THRESHOLD = 0.05  # the search for a peak threshold stops here (a few hundred features of a 2 MP photo)
+PEAK_SAMPLE = 2  # images the peak threshold is searched on
+PEAK_STEPS = 4  # extractions of that sample after the first
+PEAK_FILL = 0.8  # the sample's mean number of features sought, as a fraction of the cap (most images then fit)
+
+
+def peak_threshold(count: Callable[[float], float], base: float, cap: int, steps: int = PEAK_STEPS) -> float:
+    """The lowest SIFT peak threshold, from ``base`` up, at which ``count(threshold)`` (the sample's
+    mean number of features, uncapped; decreasing) is at most ``PEAK_FILL`` x ``cap``. Why: past its
+    cap COLMAP drops an image's features of the finest octaves first, the best-localised ones (a DTU
+    1600x1200 image at 0.002: 30k features; capped to 12k, median scale 1.46 px against 1.16 for all
+    30k), and at the paper's resolution that cost a fifth of the accuracy (DTU scan65 0.136 deg at
+    0.002 against 0.114 at 0.0067, 8.9k features an image); a higher threshold keeps the
+    highest-contrast features of every scale instead. Regula falsi on log threshold against log
+    count, in at most ``steps`` extractions after the first; the lowest threshold seen that fits
+    (``MAX_PEAK_THRESHOLD`` if none)."""
+    target = PEAK_FILL * cap
+    c = count(base)
+    if c <= target:
+        return base
+    lo, c_lo, hi, c_hi = base, c, MAX_PEAK_THRESHOLD, None
+    for _ in range(steps):
+        if c_hi is None:  # no count above the target yet: a step as if the count fell as 1 / threshold
+            t = min(hi, lo * c_lo / target)
+        else:
+            w = (np.log(c_lo) - np.log(target)) / (np.log(c_lo) - np.log(max(c_hi, 1.0)))
+            t = float(np.exp(np.log(lo) + min(max(w, 0.1), 0.9) * (np.log(hi) - np.log(lo))))
+        c = count(t)
+        if c > target:
+            lo, c_lo = t, c
+        else:
+            hi, c_hi = t, c
+            if c >= 0.85 * target:
+                break
+    return hi
+
+
+def sample_counts(ws: Workspace, names: list[str], conf: FeatureConfig, size: int, log: Path) -> Callable[[float], float]:
+    """``count(threshold)``: the mean number of SIFT features of the images ``names`` at that peak
+    threshold, uncapped (each call one extraction into a temporary database)."""
+    def count(peak: float) -> float:
+        with tempfile.TemporaryDirectory(prefix="colporf-") as tmp, native_stderr_to(log):
+            database = Path(tmp) / "sample.db"
+            pycolmap.extract_features(database, ws.images, image_names=names,
+                                      extraction_options=extraction_options(conf, size, 10**7, peak),
+                                      device=pycolmap.Device.cpu)
+            db = pycolmap.Database.open(str(database))
+            try:
+                return float(np.mean([db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()]))
+            finally:
+                db.close()
+    return count
+
+
 MIN_MATCH_FEATURES = 1024  # the matching work budget never takes the features per image below this
 
 
@@ -131,20 +186,28 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in registered_ids(ws.rec)]
     size = sift_image_size([(c.width, c.height) for c in cams], conf)
     n_features = match_features(len(pairs), conf)
-    logger.info("denser SIFT: up to %d features per image at <= %d px, matched on %d verified pairs", n_features,
-                size, len(pairs))
+    ids = registered_ids(ws.rec)
+    sample = [ws.rec.images[ids[(2 * k + 1) * len(ids) // (2 * PEAK_SAMPLE)]].name for k in range(PEAK_SAMPLE)]
+    try:
+        with step("SIFT peak threshold"):
+            peak = peak_threshold(sample_counts(ws, sorted(set(sample)), conf, size, log), conf.peak_threshold,
+                                  n_features) if todo_images else conf.peak_threshold
+    except Exception as e:
+        raise ColporfError(f"denser feature extraction failed: {e} (see {log.name})") from None
+    logger.info("denser SIFT: up to %d features per image at <= %d px, peak threshold %.4g, matched on %d verified"
+                " pairs", n_features, size, peak, len(pairs))
     names = [ws.rec.images[i].name for i in todo_images]
     chunks = [names[k:k + conf.chunk_images] for k in range(0, len(names), conf.chunk_images)]
     try:  # COLMAP's log goes to the log file around each call; the progress bars stay on the terminal
         with step("SIFT extraction"):
             if not pool.remote:
-                extract = extraction_options(conf, size, n_features)
+                extract = extraction_options(conf, size, n_features, peak)
                 for _ in pool.map(lambda chunk: _extract_here(dense, ws.images, chunk, extract, log), chunks,
                                   desc="SIFT extraction", show_progress=show_progress):
                     pass
             else:
                 ids = {ws.rec.images[i].name: i for i in todo_images}
-                for _, found in pool.map(extract_task, chunks, conf, size, n_features, desc="SIFT extraction",
+                for _, found in pool.map(extract_task, chunks, conf, size, n_features, peak, desc="SIFT extraction",
                                          load=lambda chunk: {n: (ws.images / n).read_bytes() for n in chunk},
                                          show_progress=show_progress):
                     _write(dense, lambda db: write_features(db, ids, found))

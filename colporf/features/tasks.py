@@ -24,12 +24,12 @@ Features = tuple[np.ndarray, pycolmap.FeatureDescriptors]  # keypoints (COLMAP's
 PairResult = tuple[int, int, np.ndarray | None, pycolmap.TwoViewGeometry | None]  # ids, matches, verification
 
 
-def extraction_options(conf: FeatureConfig, size: int, n_features: int) -> pycolmap.FeatureExtractionOptions:
-    """The denser SIFT: ``n_features`` per image at <= ``size`` px, on the CPU."""
+def extraction_options(conf: FeatureConfig, size: int, n_features: int, peak: float) -> pycolmap.FeatureExtractionOptions:
+    """The denser SIFT: at most ``n_features`` per image at <= ``size`` px, peak threshold ``peak``, on the CPU."""
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
     extract.max_image_size = size
-    extract.sift.max_num_features, extract.sift.peak_threshold = n_features, conf.peak_threshold
+    extract.sift.max_num_features, extract.sift.peak_threshold = n_features, peak
     return extract
 
 
@@ -62,7 +62,8 @@ def skeleton(source: Path) -> bytes:
         return path.read_bytes()
 
 
-def extract_task(files: dict[str, bytes], conf: FeatureConfig, size: int, n_features: int) -> dict[str, Features]:
+def extract_task(files: dict[str, bytes], conf: FeatureConfig, size: int, n_features: int,
+                 peak: float) -> dict[str, Features]:
     """Denser SIFT of the images ``files`` holds (name -> the file's bytes)."""
     with tempfile.TemporaryDirectory(prefix="colporf-") as tmp:
         root = Path(tmp) / "images"
@@ -71,7 +72,7 @@ def extract_task(files: dict[str, bytes], conf: FeatureConfig, size: int, n_feat
             (root / name).write_bytes(data)
         database = Path(tmp) / "features.db"
         pycolmap.extract_features(database, root, image_names=list(files),
-                                  extraction_options=extraction_options(conf, size, n_features),
+                                  extraction_options=extraction_options(conf, size, n_features, peak),
                                   device=pycolmap.Device.cpu)
         db = pycolmap.Database.open(str(database))
         try:
