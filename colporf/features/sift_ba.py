@@ -137,7 +137,8 @@ def peak_threshold(count: Callable[[float], float], base: float, cap: int, steps
     return hi
 
 
-def sample_counts(ws: Workspace, names: list[str], conf: FeatureConfig, size: int, log: Path) -> Callable[[float], float]:
+def sample_counts(ws: Workspace, names: list[str], conf: FeatureConfig, size: int,
+                  log: Path) -> Callable[[float], float]:
     """``count(threshold)``: the mean number of SIFT features of the images ``names`` at that peak
     threshold, uncapped (each call one extraction into a temporary database)."""
     def count(peak: float) -> float:
@@ -183,10 +184,10 @@ def densify(ws: Workspace, conf: FeatureConfig, dense: Path, log: Path, show_pro
     if len(todo_images) < len(ws.names) or len(todo_pairs) < len(pairs):
         logger.info("denser SIFT: resuming with %d of %d images and %d of %d pairs left", len(todo_images),
                     len(ws.names), len(todo_pairs), len(pairs))
-    cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in registered_ids(ws.rec)]
+    ids = registered_ids(ws.rec)
+    cams = [ws.rec.cameras[ws.rec.images[i].camera_id] for i in ids]
     size = sift_image_size([(c.width, c.height) for c in cams], conf)
     n_features = match_features(len(pairs), conf)
-    ids = registered_ids(ws.rec)
     sample = [ws.rec.images[ids[(2 * k + 1) * len(ids) // (2 * PEAK_SAMPLE)]].name for k in range(PEAK_SAMPLE)]
     try:
         with step("SIFT peak threshold"):

@@ -24,7 +24,8 @@ Features = tuple[np.ndarray, pycolmap.FeatureDescriptors]  # keypoints (COLMAP's
 PairResult = tuple[int, int, np.ndarray | None, pycolmap.TwoViewGeometry | None]  # ids, matches, verification
 
 
-def extraction_options(conf: FeatureConfig, size: int, n_features: int, peak: float) -> pycolmap.FeatureExtractionOptions:
+def extraction_options(conf: FeatureConfig, size: int, n_features: int,
+                       peak: float) -> pycolmap.FeatureExtractionOptions:
     """The denser SIFT: at most ``n_features`` per image at <= ``size`` px, peak threshold ``peak``, on the CPU."""
     extract = pycolmap.FeatureExtractionOptions()
     extract.use_gpu, extract.num_threads = False, conf.threads
