@@ -117,7 +117,14 @@ def test_the_peak_threshold_is_raised_until_the_features_fit_the_cap():
     target = sift_ba.PEAK_FILL * 11952
     print(f"threshold {t:.5f}: {dtu_like(t):.0f} features, {len(calls) - 1} extractions")
     assert 0.85 * target <= dtu_like(t) <= target and len(calls) - 1 <= 1 + sift_ba.PEAK_STEPS
-    assert sift_ba.peak_threshold(lambda t: 1e6, 0.002, 1000) == sift_ba.MAX_PEAK_THRESHOLD
+    calls.clear()
+
+    def slow(t: float) -> float:  # a synthetic capture: 3.9k features at 0.002, 2.6k at 0.014, 350 at 0.05
+        calls.append(t)
+        return float(np.interp(np.log(t), np.log([0.002, 0.014, 0.05]), [3870, 2621, 353]))
+
+    t = sift_ba.peak_threshold(slow, 0.002, 2666)  # never reaches 80 % of the cap in its steps:
+    assert t == max(calls) and slow(t) > sift_ba.PEAK_FILL * 2666  # the highest tried, not the bound
 
 
 def test_bundle_adjustment_finds_the_principal_point_and_keeps_the_frame(tmp_path: Path):

@@ -114,8 +114,10 @@ def peak_threshold(count: Callable[[float], float], base: float, cap: int, steps
     30k), and at the paper's resolution that cost a fifth of the accuracy (DTU scan65 0.136 deg at
     0.002 against 0.114 at 0.0067, 8.9k features an image); a higher threshold keeps the
     highest-contrast features of every scale instead. Regula falsi on log threshold against log
-    count, in at most ``steps`` extractions after the first; the lowest threshold seen that fits
-    (``MAX_PEAK_THRESHOLD`` if none)."""
+    count, in at most ``steps`` extractions after the first; the lowest threshold seen that fits,
+    or, where the count falls too slowly for the steps to reach the target, the highest threshold
+    tried (its extra features are then what COLMAP's cap drops: a synthetic capture's images held
+    3.9k features at 0.002 and still 2.6k at 0.014, and ``MAX_PEAK_THRESHOLD`` would have left 350)."""
     target = PEAK_FILL * cap
     c = count(base)
     if c <= target:
@@ -134,7 +136,7 @@ def peak_threshold(count: Callable[[float], float], base: float, cap: int, steps
             hi, c_hi = t, c
             if c >= 0.85 * target:
                 break
-    return hi
+    return hi if c_hi is not None else lo
 
 
 def sample_counts(ws: Workspace, names: list[str], conf: FeatureConfig, size: int,
