@@ -39,8 +39,8 @@ from ..cluster import HERE, Pool
 from ..config import FeatureConfig
 from ..profiling import step
 from .guided import guided_match, workspace_guides
-from .tasks import (empty_copy, extract_task, extraction_options, match_task, matching_options, skeleton,
-                    write_features, write_pairs)
+from .tasks import (empty_copy, extract_task, extraction_options, match_listed, match_task, skeleton, write_features,
+                    write_pairs)
 
 DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away frees next
 
@@ -252,8 +252,7 @@ def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], con
     chunks = [pairs[k:k + conf.chunk_pairs] for k in range(0, len(pairs), conf.chunk_pairs)]
     try:
         if not pool.remote:
-            match, verify = matching_options(conf)
-            for _ in pool.map(lambda chunk: _match_here(ws, database, chunk, match, verify, log), chunks, desc=desc,
+            for _ in pool.map(lambda chunk: _match_here(ws, database, chunk, conf, log), chunks, desc=desc,
                               show_progress=show_progress):
                 pass
             return
@@ -272,14 +271,10 @@ def match_pairs(ws: Workspace, database: Path, pairs: list[tuple[int, int]], con
         raise ColporfError(f"feature matching failed: {e} (see {log.name})") from None
 
 
-def _match_here(ws: Workspace, database: Path, chunk: list[tuple[int, int]], match: pycolmap.FeatureMatchingOptions,
-                verify: pycolmap.TwoViewGeometryOptions, log: Path) -> None:
-    pairing = pycolmap.ImportedPairingOptions()
-    pairing.match_list_path = str(ws.root / "pairs.txt")
-    (ws.root / "pairs.txt").write_text("".join(f"{ws.rec.images[a].name} {ws.rec.images[b].name}\n" for a, b in chunk))
+def _match_here(ws: Workspace, database: Path, chunk: list[tuple[int, int]], conf: FeatureConfig, log: Path) -> None:
     with native_stderr_to(log):
-        pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
-                                   verification_options=verify, device=pycolmap.Device.cpu)
+        names = [(ws.rec.images[a].name, ws.rec.images[b].name) for a, b in chunk]
+        match_listed(database, ws.root / "pairs.txt", names, conf)
 
 
 def guided_first(ws: Workspace, database: Path, pairs: list[tuple[int, int]], conf: FeatureConfig, log: Path,

@@ -9,7 +9,6 @@ path uses, so both compute the same (tests/test_cluster.py compares the database
 
 from __future__ import annotations
 
-import os
 import shutil
 import sqlite3
 import tempfile
@@ -99,13 +98,19 @@ def match_task(job: tuple[list[tuple[int, int]], dict[int, Features]], base: byt
             names = {i: db.read_image(i).name for i in features}
         finally:
             db.close()
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = os.path.join(tmp, "pairs.txt")
-        Path(pairing.match_list_path).write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
-        match, verify = matching_options(conf)
-        pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
-                                   verification_options=verify, device=pycolmap.Device.cpu)
+        match_listed(database, Path(tmp) / "pairs.txt", [(names[a], names[b]) for a, b in pairs], conf)
         return read_pairs(database, pairs)
+
+
+def match_listed(database: Path, pairs_file: Path, pairs: list[tuple[str, str]], conf: FeatureConfig) -> None:
+    """COLMAP's matcher and verification (:func:`matching_options`) on the image pairs ``pairs``
+    (names) of ``database``, listed in ``pairs_file`` for it."""
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pairs_file)
+    match, verify = matching_options(conf)
+    pycolmap.match_image_pairs(database, matching_options=match, pairing_options=pairing,
+                               verification_options=verify, device=pycolmap.Device.cpu)
 
 
 def read_pairs(database: Path, pairs: list[tuple[int, int]]) -> list[PairResult]:
