@@ -310,7 +310,7 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
                                   show_progress, intrinsics_blocks(feat.rec, feat.groups, conf.featuremetric))
     ev = evidence(rec, ws, log)
     if keypoint_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages, "featuremetric BA", FEATUREMETRIC):
-        return FeatureResult(rec, feat.database, feat.groups, feat.log), rec, ev
+        return FeatureResult(rec, feat.database, feat.groups, feat.log, feat.adjusted), rec, ev
     return feat, feat.rec, ev_start
 
 
@@ -321,17 +321,20 @@ def adjusted_features(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     bundle adjustment again on them, continuing from ``start`` (its rounds as ``clock`` permits);
     KA's figures."""
     adjusted_db, figures = folder / "database_ka.db", folder / "keypoints.json"
+    solved = None
     if adjusted_db.is_file() and figures.is_file():  # left by an interrupted run of the same settings
         stats = json.loads(figures.read_text())
         logger.info("keypoint adjustment: the saved result of the interrupted run")
     else:
         matches = read_matches(feat.database, image_ids)
-        adjusted, stats = adjust_keypoints(matches, read_shapes(feat.database, image_ids), images, image_ids,
-                                           conf.keypoints, show_progress, pool)
+        adjusted, stats, solved = adjust_keypoints(matches, read_shapes(feat.database, image_ids), images, image_ids,
+                                                   conf.keypoints, show_progress, pool)
         atomic_write(figures, lambda tmp: tmp.write_text(json.dumps(stats)))
         write_adjusted(feat.database, adjusted_db, adjusted)
-    return adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
-                  start=start, may_continue=clock.permits), stats
+    result = adjust(ws, adjusted_db, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout,
+                    start=start, may_continue=clock.permits)
+    result.adjusted = solved
+    return result, stats
 
 
 def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
@@ -343,18 +346,19 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict,
                   label: str = "keypoint adjustment", name: str = "keypoint_adjustment") -> bool:
-    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs' matches agree
-    significantly better with them than with ``start`` (a lead within the noise is a tie, and a tie
-    keeps ``start``, unlike the joint stage's gate) and the database's matches pass the sanity
-    bound. Significantly, not merely a lower mean, since 2026-12-22: on DTU scan65 at 1600x1200
-    keypoint adjustment led by 0.00005 px (0.02 %) and cost 0.0135 deg (0.1289 against 0.1154);
-    at 800x600 it led by 0.0018 px and gained. Moving keypoints lowers the reprojection error of the moved keypoints by construction,
-    so that error cannot decide. The sign of the held-out difference agreed with the sign of the
-    rotation error's change in 23 of 29 benchmark runs with ground truth (descriptors and settings
-    varied on DTU scan65, the plain and the bundled scene); of the others, two were gains it would
-    refuse and four losses it would keep, the largest (+0.06 deg, without the affine window
-    correction) at 0.0004 px of held-out difference. Without held-out pairs, the database check
-    alone. The featuremetric BA's cameras are judged the same way."""
+    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs'
+    matches agree significantly better with them than with ``start`` (a lead within the noise is a
+    tie, and a tie keeps ``start``, unlike the joint stage's gate) and the database's matches pass
+    the sanity bound. Significantly, not merely a lower mean, since 2026-12-22: on DTU scan65 at
+    1600x1200 keypoint adjustment led by 0.00005 px (0.02 %) and cost 0.0135 deg (0.1289 against
+    0.1154); at 800x600 it led by 0.0018 px and gained. Moving keypoints lowers the reprojection
+    error of the moved keypoints by construction, so that error cannot decide. The sign of the
+    held-out difference agreed with the sign of the rotation error's change in 23 of 29 benchmark
+    runs with ground truth (descriptors and settings varied on DTU scan65, the plain and the
+    bundled scene); of the others, two were gains it would refuse and four losses it would keep,
+    the largest (+0.06 deg, without the affine window correction) at 0.0004 px of held-out
+    difference. Without held-out pairs, the database check alone. The featuremetric BA's cameras
+    are judged the same way."""
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = heldout_summary(ws, d)
     if len(d["with"]) < 2:
@@ -478,9 +482,11 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
         ka = stages.get("keypoint_adjustment", {})
         database = with_heldout_pairs(ws, folder / DENSE_DB, folder / "database_all.db", conf.features, log,
                                       show_progress, pool)
-    if ka.get("kept"):  # keypoint adjustment is redone on the tracks of all pairs
-        adjusted, _ = adjust_keypoints(read_matches(database, image_ids), read_shapes(database, image_ids), images,
-                                       image_ids, conf.keypoints, show_progress, pool)
+    redone: dict = {}
+    if ka.get("kept"):  # keypoint adjustment is redone on the tracks of all pairs, from what it found on the others
+        adjusted, redone["keypoint_adjustment"], _ = adjust_keypoints(
+            read_matches(database, image_ids), read_shapes(database, image_ids), images, image_ids, conf.keypoints,
+            show_progress, pool, known=feat.adjusted)
         write_adjusted(database, folder / "database_all_ka.db", adjusted)
         database = folder / "database_all_ka.db"
     refit = adjust(ws, database, conf.intrinsics.mode, conf.features, log, show_progress, layout=layout, start=start,
@@ -495,7 +501,8 @@ def refit_all_pairs(ws: Workspace, conf: RefineConfig, feat: FeatureResult, star
     moved = rotation_angle_deg(*R)
     kept = ev.sane(ev_in)
     stages["refit_all_pairs"] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "evidence",
-                                 "pairs_added": len(ws.heldout), "mean_rotation_change_deg": float(np.mean(moved))}
+                                 "pairs_added": len(ws.heldout), "mean_rotation_change_deg": float(np.mean(moved)),
+                                 **redone}
     (logger.info if kept else logger.warning)(
         "refit on all pairs (%d held-out pairs added) %s: rotation change %.4f deg on average", len(ws.heldout),
         "kept" if kept else "not kept (the database's matches fail the sanity bound)", float(np.mean(moved)))

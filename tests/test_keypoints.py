@@ -132,11 +132,28 @@ def test_jittered_keypoints_come_back(bundled, descriptor: str):
     noisy, truth, scored = jittered(gt, ids, matches, np.random.default_rng(0))
     before = errors(noisy.keypoints, truth, scored)
     conf = KeypointConfig(descriptor=descriptor)
-    adjusted, stats = adjust_keypoints(noisy, shapes, images, ids, conf, show_progress=False)
+    adjusted, stats, _ = adjust_keypoints(noisy, shapes, images, ids, conf, show_progress=False)
     after = errors(adjusted, truth, scored)
     print(f"{descriptor}: {len(after)} scored keypoints, error median {np.median(before):.3f} -> {np.median(after):.3f}"
           f" px, 90th percentile {np.percentile(after, 90):.3f}; {stats}")
     assert np.median(after) < JITTER / 3
+
+
+def test_a_later_adjustment_reuses_what_an_earlier_one_found(bundled):
+    """KA on all pairs, seeded with KA on nine tenths of them (the refit on all pairs), finds what
+    KA on all pairs alone finds: the nodes that kept their reference are taken over, the others solved."""
+    _, ids, images, matches, shapes = bundled
+    conf = KeypointConfig()
+    fewer = Matches([p for k, p in enumerate(matches.pairs) if k % 10],
+                    [m for k, m in enumerate(matches.index) if k % 10], matches.keypoints)
+    _, first, solved = adjust_keypoints(fewer, shapes, images, ids, conf, show_progress=False)
+    alone, stats, _ = adjust_keypoints(matches, shapes, images, ids, conf, show_progress=False)
+    seeded, reused, _ = adjust_keypoints(matches, shapes, images, ids, conf, show_progress=False, known=solved)
+    print(first, stats, reused)
+    assert stats["keypoints_reused"] == 0 and 0.3 * stats["keypoints_in_tracks"] < reused["keypoints_reused"]
+    assert reused["keypoints_reused"] < stats["keypoints_in_tracks"]  # some nodes got a new reference
+    assert reused["keypoints_moved"] == stats["keypoints_moved"]
+    assert max(np.abs(seeded[i] - alone[i]).max() for i in alone) < 1e-4
 
 
 def test_plain_images_move_nothing(bundled):
@@ -147,7 +164,7 @@ def test_plain_images_move_nothing(bundled):
     plain = ImageStore(np.round(128 + 0.02 * (pixels - pixels.mean())).astype(np.uint8), images.offsets,
                        images.sizes, images.scale)
     noisy, truth, scored = jittered(gt, ids, matches, np.random.default_rng(1))
-    adjusted, stats = adjust_keypoints(noisy, shapes, plain, ids, KeypointConfig(), show_progress=False)
+    adjusted, stats, _ = adjust_keypoints(noisy, shapes, plain, ids, KeypointConfig(), show_progress=False)
     print(stats)
     assert stats["keypoints_moved"] == 0
     assert all(np.array_equal(adjusted[i], noisy.keypoints[i]) for i in ids)

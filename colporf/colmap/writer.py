@@ -115,15 +115,20 @@ def native_stderr_to(path: Path) -> Iterator[None]:
 
 
 @step("triangulation")
-def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path, work: Path,
+def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path | None, work: Path,
                 log: Path) -> pycolmap.Reconstruction:
     """3D points from the database's matches with the poses held fixed (COLMAP's point_triangulator),
     in a copy of ``rec`` (pycolmap replaces the points of the model it is given).
 
     ``database`` must be a workspace database (never the user's): its cameras are set to the model's first, since
-    COLMAP requires them to agree (a model given other intrinsics than SfM's would fail).
+    COLMAP requires them to agree (a model given other intrinsics than SfM's would fail). The points' colours
+    are read from ``images_dir``; ``None`` leaves them black, for the triangulations no output keeps: COLMAP then
+    reads no image, which was a quarter of a call's time at 800x600 (2.5 against 3.4 s, the same points).
     """
     work.mkdir(parents=True, exist_ok=True)
+    if images_dir is None:  # COLMAP warns once per image it cannot read and goes on
+        images_dir = work / "no-images"
+        images_dir.mkdir(exist_ok=True)
     try:
         db = pycolmap.Database.open(str(database))
         try:

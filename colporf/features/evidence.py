@@ -60,7 +60,7 @@ class Evidence:
 @step("held-out evidence")
 def evidence(rec: pycolmap.Reconstruction, ws: Workspace, log: Path) -> Evidence:
     """Triangulate the user's verified matches with ``rec``'s poses and cameras (workspace names)."""
-    tri = triangulate(rec, ws.database, ws.images, ws.root / "evidence", log)
+    tri = triangulate(rec, ws.database, None, ws.root / "evidence", log)
     return Evidence(float(tri.compute_mean_reprojection_error()), int(tri.compute_num_observations()),
                     int(tri.num_points3D()))
 

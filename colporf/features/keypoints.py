@@ -418,51 +418,100 @@ def adjust_chunk(job: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | Non
     return delta.double().numpy(), ok.numpy()
 
 
+NODE_PAIR = np.dtype([("node", "<i8"), ("reference", "<i8")])  # (image id << 32 | keypoint) of a node and its reference
+
+
+@dataclass
+class Solved:
+    """What keypoint adjustment found for each node, by the node and its track's reference (sorted
+    :data:`NODE_PAIR` keys). A node's offset depends on nothing else: its window and SIFT frame,
+    its reference's, and the images (:func:`solve` treats the nodes as independent problems). So a
+    later adjustment whose tracks kept a node's reference takes its offset from here: the refit on
+    all pairs, whose held-out matches leave 77 % of DTU scan65's nodes (800x600) with their reference."""
+
+    keys: np.ndarray  # [n] NODE_PAIR, sorted
+    offsets: np.ndarray  # [n x 2] full-resolution px
+    moved: np.ndarray  # [n] bool
+
+    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which of ``keys`` are here, and where (valid where found)."""
+        at = np.minimum(np.searchsorted(self.keys, keys), max(len(self.keys) - 1, 0))
+        found = self.keys[at] == keys if len(self.keys) else np.zeros(len(keys), bool)
+        return found, at
+
+
+def _node_pairs(tracks: Tracks, image_ids: list[int]) -> np.ndarray:
+    ids = np.asarray(image_ids, np.int64)[tracks.image]
+    node = (ids << 32) | tracks.keypoint.astype(np.int64)
+    keys = np.empty(len(node), NODE_PAIR)
+    keys["node"], keys["reference"] = node, node[tracks.reference]
+    return keys
+
+
+def _subset(tracks: Tracks, nodes: np.ndarray) -> Tracks:
+    """The ``nodes`` (sorted, each with its reference) as tracks of their own."""
+    index = np.full(len(tracks.image), -1)
+    index[nodes] = np.arange(len(nodes))
+    return Tracks(tracks.image[nodes], tracks.keypoint[nodes], tracks.track[nodes], index[tracks.reference[nodes]])
+
+
 @step("adjusting keypoints")
 def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, images: ImageStore, image_ids: list[int],
-                     conf: KeypointConfig, show_progress: bool, pool: Pool = HERE
-                     ) -> tuple[dict[int, np.ndarray], dict]:
+                     conf: KeypointConfig, show_progress: bool, pool: Pool = HERE, known: Solved | None = None
+                     ) -> tuple[dict[int, np.ndarray], dict, Solved]:
     """Adjusted keypoints (image id -> [K x 2] COLMAP coordinates, full resolution; every keypoint,
-    moved or not) of the images in ``images`` (``image_ids`` order), and KA's figures. ``shapes``
-    (:func:`read_shapes`) turn each window into its reference's frame; None: windows as they are.
-    The sub-problems run here or on ``pool``'s cluster."""
+    moved or not) of the images in ``images`` (``image_ids`` order), KA's figures, and its result per
+    node. ``shapes`` (:func:`read_shapes`) turn each window into its reference's frame; None: windows
+    as they are. The nodes ``known`` holds (an adjustment of the same keypoints with the same
+    settings) are taken from it, the others solved, here or on ``pool``'s cluster."""
     t0 = time.perf_counter()
     tracks, _ = build_tracks(matches, image_ids)
     all_kp, base = _flat([matches.keypoints.get(i, np.zeros((0, 2))) for i in image_ids])
     rows = base[tracks.image] + tracks.keypoint  # each node's row in ``all_kp``
-    uv = all_kp[rows]
+    keys = _node_pairs(tracks, image_ids)
+    offsets = np.zeros((len(rows), 2))
+    moved = np.zeros(len(rows), bool)
+    found = np.zeros(len(rows), bool)
+    if known is not None:
+        found, at = known.find(keys)
+        offsets[found], moved[found] = known.offsets[at[found]], known.moved[at[found]]
+    need = ~found
+    need[tracks.reference[~found]] = True  # a node is solved against its reference's window
+    todo = np.flatnonzero(need)
+    sub = _subset(tracks, todo)
+    uv = all_kp[rows[todo]]
     radius = crop_radius(conf)
-    windows, origin = extract_windows(images, tracks, uv, radius, show_progress)
-    xy = uv / images.scale[tracks.image] - 0.5 - origin  # node position inside its window
+    windows, origin = extract_windows(images, sub, uv, radius, show_progress)
+    xy = uv / images.scale[sub.image] - 0.5 - origin  # node position inside its window
     warps = None if shapes is None else relative_warps(
-        tracks, [shapes.get(i, np.zeros((len(matches.keypoints.get(i, ())), 2, 2))) for i in image_ids], images.scale)
-    offsets = np.zeros_like(uv)
-    moved = np.zeros(len(uv), bool)
+        sub, [shapes.get(i, np.zeros((len(matches.keypoints.get(i, ())), 2, 2))) for i in image_ids], images.scale)
     # sub-problems are whole tracks; orientations hold 8 maps of a larger window per keypoint
     per_chunk = conf.chunk if conf.descriptor == "ncc" else max(1, conf.chunk // (4 * ORIENTATIONS))
     chunks, begin = [], 0
-    lasts = np.flatnonzero(np.diff(tracks.track)).tolist() + ([len(uv) - 1] if len(uv) else [])  # of each track
+    lasts = np.flatnonzero(np.diff(sub.track)).tolist() + ([len(uv) - 1] if len(uv) else [])  # of each track
     for last in lasts:
         if last + 1 - begin >= per_chunk or last + 1 == len(uv):
             chunks.append((begin, last + 1))
             begin = last + 1
-    load = (lambda c: (windows[c[0]:c[1]], xy[c[0]:c[1]], tracks.reference[c[0]:c[1]] - c[0],
+    load = (lambda c: (windows[c[0]:c[1]], xy[c[0]:c[1]], sub.reference[c[0]:c[1]] - c[0],
                        None if warps is None else warps[c[0]:c[1]]))
     for k, (delta, ok) in pool.map(adjust_chunk, chunks, conf, load=load, desc="keypoint adjustment",
                                    show_progress=show_progress):
         sl = slice(*chunks[k])
-        offsets[sl] = delta * images.scale[tracks.image[sl]]
-        moved[sl] = ok
+        offsets[todo[sl]] = delta * images.scale[sub.image[sl]]
+        moved[todo[sl]] = ok
     adjusted = all_kp.copy()
     adjusted[rows[moved]] += offsets[moved]
     out = {i: adjusted[b:b + len(matches.keypoints[i])] for i, b in zip(image_ids, base) if i in matches.keypoints}
     disp = np.linalg.norm(offsets[moved], axis=1)
-    stats = {"descriptor": conf.descriptor, "tracks": tracks.num_tracks, "keypoints_in_tracks": int(len(uv)),
-             "keypoints_moved": int(moved.sum()),
+    stats = {"descriptor": conf.descriptor, "tracks": tracks.num_tracks, "keypoints_in_tracks": int(len(rows)),
+             "keypoints_moved": int(moved.sum()), "keypoints_reused": int(found.sum()),
              "displacement_px_median": float(np.median(disp)) if len(disp) else 0.0,
              "displacement_px_p95": float(np.percentile(disp, 95)) if len(disp) else 0.0,
              "seconds": time.perf_counter() - t0}
-    logger.info("keypoint adjustment (%s): %d of %d keypoints in %d tracks moved, median %.3f px, 95th percentile"
-                " %.3f px (%.1f s)", conf.descriptor, stats["keypoints_moved"], len(uv), tracks.num_tracks,
-                stats["displacement_px_median"], stats["displacement_px_p95"], stats["seconds"])
-    return out, stats
+    logger.info("keypoint adjustment (%s): %d of %d keypoints in %d tracks moved (%d as an earlier adjustment found),"
+                " median %.3f px, 95th percentile %.3f px (%.1f s)", conf.descriptor, stats["keypoints_moved"],
+                len(rows), tracks.num_tracks, stats["keypoints_reused"], stats["displacement_px_median"],
+                stats["displacement_px_p95"], stats["seconds"])
+    order = np.argsort(keys, kind="stable")
+    return out, stats, Solved(keys[order], offsets[order], moved[order])

@@ -39,6 +39,7 @@ from ..cluster import HERE, Pool
 from ..config import FeatureConfig
 from ..profiling import step
 from .guided import guided_match, workspace_guides
+from .keypoints import Solved
 from .tasks import (empty_copy, extract_task, extraction_options, match_listed, match_task, skeleton, write_features,
                     write_pairs)
 
@@ -48,12 +49,14 @@ DEMOTE = {"all": "focal-pp", "focal-pp": "none"}  # what a camera that ran away 
 @dataclass
 class FeatureResult:
     """The start of the joint optimisation (workspace names), the database its epipolar term
-    reads, the camera groups and what happened, for the report."""
+    reads, the camera groups, what happened (for the report) and, after keypoint adjustment, its
+    result per node (the refit on all pairs takes what it can from there)."""
 
     rec: pycolmap.Reconstruction
     database: Path
     groups: list[CameraGroup]
     log: list[dict] = field(default_factory=list)
+    adjusted: Solved | None = None  # what keypoint adjustment found per node, where it made ``database``
 
 
 def dense_database(ws: Workspace, dense: Path) -> pycolmap.Database:
@@ -443,7 +446,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     if not (conf.densify or conf.bundle_adjust):
         return FeatureResult(rec, database, groups)
     t0 = time.perf_counter()
-    tri = triangulate(rec, database, ws.images, ws.root / "triangulation", log)
+    tri = triangulate(rec, database, None, ws.root / "triangulation", log)
     history = [{"round": 0, "observations": observations(tri), "seconds": time.perf_counter() - t0}]
     logger.info("triangulation with the input poses: %d points, %d observations", tri.num_points3D(),
                 observations(tri))
@@ -453,7 +456,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
     if tri.num_points3D() == 0:
         raise ColporfError("no 3D point could be triangulated from the matches with the input poses")
     if any(not np.allclose(rec.cameras[c].params, g.member(c).params) for g in groups for c in g.camera_ids):
-        tri = triangulate(onto_groups(tri, groups), database, ws.images, ws.root / "triangulation", log)
+        tri = triangulate(onto_groups(tri, groups), database, None, ws.root / "triangulation", log)
         logger.info("triangulation with the group cameras: %d points, %d observations", tri.num_points3D(),
                     observations(tri))
     set_freedom(groups, image_observations(tri), *freedom)
@@ -468,7 +471,7 @@ def adjust(ws: Workspace, database: Path, mode: str, conf: FeatureConfig, log: P
                   dynamic_ncols=True)
     for round_ in rounds:
         posed = bundle_adjust(tri, groups, conf.threads, log, free_sensors)
-        retri = triangulate(posed, database, ws.images, ws.root / "triangulation", log)
+        retri = triangulate(posed, database, None, ws.root / "triangulation", log)
         seen, grown = observations(tri), observations(retri)
         history.append({"round": round_ + 1, "observations": grown, "seconds": time.perf_counter() - t0})
         logger.info("round %d: re-triangulation %d -> %d track observations", round_ + 1, seen, grown)
