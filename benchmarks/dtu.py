@@ -297,6 +297,12 @@ def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, s
             "grid_dx_dy_median": [[dx, dy, m] for (dx, dy), m in sorted(grid.items())]}
 
 
+def shared_rotation(res: dict) -> dict:
+    """The rotation error's part every camera shares, and the mean without it (colporf evaluate)."""
+    return {"common_rotation_deg": res["common_rotation_deg"],
+            "without_common_deg": res["rotation_deg_without_common"]["mean"]}
+
+
 def run_row(key: str, iters: int | None, device: str, work: Path, data: Path, starts: dict[str, tuple[Path, Path]],
             gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
     """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
@@ -306,7 +312,10 @@ def run_row(key: str, iters: int | None, device: str, work: Path, data: Path, st
     row, out = ROWS[key], work / "runs" / f"{key}_it{'default' if iters is None else iters}"
     record_path = out.parent / f"{out.name}.json"
     if record_path.is_file() and out.is_dir() and not rerun:
-        return json.loads(record_path.read_text())
+        record = json.loads(record_path.read_text())
+        if "common_rotation_deg" not in record:  # saved before the split was recorded
+            record.update(shared_rotation(evaluate(read_model(out), gt_rec)))
+        return record
     conf = confs["default"]()
     conf.device, conf.iters, conf.pose.model = device, iters, row.pose_model
     if row.intrinsics != "default":
@@ -321,7 +330,7 @@ def run_row(key: str, iters: int | None, device: str, work: Path, data: Path, st
               "per_iteration_ms": report["timings_s"]["per_iteration_ms"], "device": report["device"],
               "feature_stage_s": report["timings_s"]["before_training"], "time_to_deg": time_to(traj, (0.2, 0.16)),
               "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-              "torch_threads": torch.get_num_threads(), "rotation_deg": res["rotation_deg"],
+              "torch_threads": torch.get_num_threads(), "rotation_deg": res["rotation_deg"], **shared_rotation(res),
               "centre_mm": res["centre"], "num_images": res["num_images"], "cameras": report["cameras"],
               "final_losses": report["final_losses"], "trajectory": traj}
     record_path.write_text(json.dumps(record, indent=1))
@@ -461,9 +470,10 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     for name, (kind, rec, wall) in models.items():
         res = evaluate(rec, gt_rec)
         base[name] = {"rotation_deg": res["rotation_deg"]["mean"], "centre_mm": res["centre"]["mean"], "kind": kind,
-                      "wall_s": wall, "iters": None, "num_images": res["num_images"],
+                      "wall_s": wall, "iters": None, "num_images": res["num_images"], **shared_rotation(res),
                       "cameras": {str(k): [c.model_name, list(map(float, c.params))] for k, c in rec.cameras.items()}}
-        table.append({"row": name, **{k: base[name][k] for k in ("rotation_deg", "centre_mm", "wall_s", "iters")}})
+        table.append({"row": name, **{k: base[name][k] for k in ("rotation_deg", "centre_mm", "wall_s", "iters",
+                                                                 "common_rotation_deg", "without_common_deg")}})
 
     records = []
     for key in keys:
@@ -475,7 +485,8 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
         records.append(r)
         hit = (r.get("time_to_deg") or {}).get("0.2")
         table.append({"row": r["label"], "rotation_deg": r["rotation_deg"]["mean"], "centre_mm": r["centre_mm"]["mean"],
-                      "wall_s": r["wall_s"], "iters": r["iters"], "to_0.2_s": hit and hit["wall_s"]})
+                      "wall_s": r["wall_s"], "iters": r["iters"], "to_0.2_s": hit and hit["wall_s"],
+                      **{k: r[k] for k in ("common_rotation_deg", "without_common_deg")}})
         if r["trajectory"]:
             click.echo(f"   trajectory end {r['trajectory'][-1]['rotation_deg']:.4f} deg, final model "
                        f"{r['rotation_deg']['mean']:.4f} deg (they agree unless the gate refused the joint stage);"
@@ -484,10 +495,14 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     size = "x".join(map(str, image_size(data)))
     click.echo(f"\n{'stand-in' if quick else 'DTU scan65'} at {size}, {sfm.num_reg_images()}/{len(gt_cal)} images "
                f"registered; {mode}")
-    click.echo(f"{'row':50s} {'rot deg':>8s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s} {'to 0.2 deg s':>12s}")
+    click.echo("(shared: the rotation every camera shares against the calibration once the centres are aligned;"
+               " rest: the mean without it)")
+    click.echo(f"{'row':50s} {'rot deg':>8s} {'shared':>7s} {'rest':>7s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s}"
+               f" {'to 0.2 deg s':>12s}")
     for t in table:
         to = t.get("to_0.2_s")
-        click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['centre_mm']:10.4f} {t['wall_s']:8.1f} "
+        click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['common_rotation_deg']:7.4f} "
+                   f"{t['without_common_deg']:7.4f} {t['centre_mm']:10.4f} {t['wall_s']:8.1f} "
                    f"{t['iters'] or '-':>6} {'-' if to is None else f'{to:.1f}':>12s}")
     duel = against_the_opponent(base, {r["row"]: r for r in records})
     if duel:

@@ -161,6 +161,8 @@ def evaluate(model: Path, reference: Path, as_json: bool) -> None:
         for row in res["per_image"]:
             click.echo(f"{row['name']:>30s}  rot {row['rotation_deg']:8.4f} deg  centre {row['centre']:.6g}")
         r, c = res["rotation_deg"], res["centre"]
+        click.echo(f"rotation shared by every camera {res['common_rotation_deg']:.4f} deg; without it, rotation mean "
+                   f"{res['rotation_deg_without_common']['mean']:.4f} deg")
         click.echo(f"{res['num_images']} images: rotation mean {r['mean']:.4f} / median {r['median']:.4f} deg, "
                    f"centre mean {c['mean']:.6g} / median {c['median']:.6g}")
 

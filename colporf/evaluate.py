@@ -23,8 +23,19 @@ def camera_poses(rec: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np
     return out
 
 
+def common_rotation(R_a: np.ndarray, R_r: np.ndarray) -> np.ndarray:
+    """The world rotation G that best turns the reference orientations ``R_r`` into ``R_a``
+    (camera-to-world, [N x 3 x 3]): the chordal mean of R_a R_r^T."""
+    U, _, Vt = np.linalg.svd((R_a @ R_r.transpose(0, 2, 1)).sum(0))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
 def evaluate(model: pycolmap.Reconstruction, reference: pycolmap.Reconstruction) -> dict:
-    """Per-image and summary rotation (deg) / centre (reference units) errors after alignment."""
+    """Per-image and summary rotation (deg) / centre (reference units) errors after alignment,
+    and the rotation error's part that every camera shares: the centres fix the alignment's
+    rotation, so where they are off the same way the orientations are all turned by one rotation
+    (DTU scan65's refined models: 0.08-0.10 deg of their 0.12-0.13 deg mean, a plain BA's 0.13-0.34,
+    docs/measurements.md). ``rotation_deg_without_common`` is what is left once that one is removed."""
     pred, ref = camera_poses(model), camera_poses(reference)
     names = sorted(set(pred) & set(ref))
     if len(names) < 3:
@@ -36,10 +47,15 @@ def evaluate(model: pycolmap.Reconstruction, reference: pycolmap.Reconstruction)
     sim = align_centres(C_p, C_r, robust=False)
     R_a, C_a = sim3_apply(sim, R_p, C_p)
     rot = rotation_angle_deg(R_r, R_a)
+    G = common_rotation(R_a, R_r)
+    rest = rotation_angle_deg(R_r, G.T @ R_a)
     cen = np.linalg.norm(C_a - C_r, axis=1)
     return {
         "num_images": len(names),
         "rotation_deg": {"mean": float(rot.mean()), "median": float(np.median(rot)), "max": float(rot.max())},
+        "common_rotation_deg": float(rotation_angle_deg(np.eye(3)[None], G[None])[0]),
+        "rotation_deg_without_common": {"mean": float(rest.mean()), "median": float(np.median(rest)),
+                                        "max": float(rest.max())},
         "centre": {"mean": float(cen.mean()), "median": float(np.median(cen)), "max": float(cen.max())},
         "sim3": {"scale": float(sim.scale), "rotation_xyzw": sim.rotation.quat.tolist(),
                  "translation": np.asarray(sim.translation).tolist()},

@@ -59,3 +59,26 @@ def test_rotation_angle_and_contraction():
     y = contract(x)
     assert torch.allclose(y[0], x[0]) and abs(float(y[1, 0]) - (2 - 1 / 3)) < 1e-6
     assert float(y.norm(dim=-1).max()) < 2.0
+
+
+def test_evaluate_separates_the_rotation_every_camera_shares():
+    """Every camera of the bundled ground truth turned by one world rotation about its centre:
+    the mean error is that rotation, all of it shared; each turned its own random way instead, the
+    shared part is small and removing it leaves the error."""
+    from colporf.evaluate import evaluate, perturb
+    from conftest import BUNDLED
+
+    gt = pycolmap.Reconstruction(str(BUNDLED / "gt"))
+    G = pycolmap.Rotation3d(np.radians(0.3) * np.array([0.6, 0.0, 0.8])).matrix()
+    turned = pycolmap.Reconstruction(gt)
+    for image in turned.images.values():
+        w_from_c = image.cam_from_world().inverse()
+        R, C = G @ w_from_c.rotation.matrix(), np.asarray(w_from_c.translation)
+        turned.frames[image.frame_id].set_cam_from_world(image.camera_id,
+                                                         pycolmap.Rigid3d(pycolmap.Rotation3d(R.T), -R.T @ C))
+    res = evaluate(turned, gt)
+    assert abs(res["rotation_deg"]["mean"] - 0.3) < 1e-6 and abs(res["common_rotation_deg"] - 0.3) < 1e-6
+    assert res["rotation_deg_without_common"]["max"] < 1e-5
+    res = evaluate(perturb(gt, 0.3, 0.0, seed=0), gt)
+    assert abs(res["rotation_deg"]["mean"] - 0.3) < 1e-6
+    assert res["common_rotation_deg"] < 0.15 and res["rotation_deg_without_common"]["mean"] > 0.25
