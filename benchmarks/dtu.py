@@ -497,8 +497,8 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
                f"registered; {mode}")
     click.echo("(shared: the rotation every camera shares against the calibration once the centres are aligned;"
                " rest: the mean without it)")
-    click.echo(f"{'row':50s} {'rot deg':>8s} {'shared':>7s} {'rest':>7s} {'centre mm':>10s} {'wall s':>8s} {'iters':>6s}"
-               f" {'to 0.2 deg s':>12s}")
+    click.echo(f"{'row':50s} {'rot deg':>8s} {'shared':>7s} {'rest':>7s} {'centre mm':>10s} {'wall s':>8s}"
+               f" {'iters':>6s} {'to 0.2 deg s':>12s}")
     for t in table:
         to = t.get("to_0.2_s")
         click.echo(f"{t['row']:50s} {t['rotation_deg']:8.4f} {t['common_rotation_deg']:7.4f} "
