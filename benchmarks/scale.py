@@ -186,11 +186,13 @@ MODES = {  # what a row's `colporf refine` runs
 @click.option("--neighbours", default=NEIGHBOURS, show_default=True, type=click.IntRange(1, None),
               help="Ring neighbours on each side that a view is matched with.")
 @click.option("--work", type=click.Path(path_type=Path), default=None, help="Folder for the temporary captures (deleted afterwards).")
+@click.option("--reports", type=click.Path(path_type=Path), default=None,
+              help="Keep each run's report.json here (its profile: `benchmarks/stages.py --report FILE`).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="colporf settings for every run.")
 @click.option("--quick", is_flag=True, help="One capture: 12 images of 640x480, a camera per image; the memory and"
               " the default rows.")
 def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_refine: bool, neighbours: int,
-         work: Path | None, overrides: tuple[str, ...], quick: bool) -> None:
+         work: Path | None, reports: Path | None, overrides: tuple[str, ...], quick: bool) -> None:
     modes = ["default" if default_refine else "feature-stage" if feature_stage else "memory"]
     if quick:
         sizes, counts, layouts, modes = "640x480", "12", "per-image", ["memory", "default"]
@@ -206,7 +208,9 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_ref
                     root = make_capture(tmp / f"{w}x{h}_{n}_{layout}", n, (w, h), layout, renders,
                                         min(neighbours, (n - 1) // 2))
                     for mode in modes:
-                        row = run(colporf_bin, root, MODES[mode] + [a for item in overrides for a in ("--set", item)])
+                        keep = None if reports is None else reports / f"{w}x{h}_{n}_{layout}_{mode}.json"
+                        row = run(colporf_bin, root, MODES[mode] + [a for item in overrides for a in ("--set", item)],
+                                  keep)
                         rows[mode].append({"size": size, "images": n, "layout": layout, "mode": mode, **row})
                         print(json.dumps(rows[mode][-1]), flush=True)
                     shutil.rmtree(root)
@@ -216,8 +220,9 @@ def main(sizes: str, counts: str, layouts: str, feature_stage: bool, default_ref
         TABLES[mode](found)
 
 
-def run(colporf_bin: str, root: Path, args: list[str]) -> dict:
-    """One `colporf refine` of the capture in ``root`` with ``args``: its figures."""
+def run(colporf_bin: str, root: Path, args: list[str], keep: Path | None = None) -> dict:
+    """One `colporf refine` of the capture in ``root`` with ``args``: its figures (its report copied to
+    ``keep``)."""
     out = root / "out"
     shutil.rmtree(out, ignore_errors=True)
     n = len(list((root / "images").iterdir()))
@@ -227,6 +232,9 @@ def run(colporf_bin: str, root: Path, args: list[str]) -> dict:
            "error": err.strip().splitlines()[-1] if code and err.strip() else ""}
     if code == 0:
         rep = json.loads((out / "report.json").read_text())
+        if keep is not None:
+            keep.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(out / "report.json", keep)
         t = rep["timings_s"]
         row.update(ms_per_iter=t["per_iteration_ms"], feature_stage_s=t.get("feature_stage", 0.0),
                    pairs=rep["summary"]["num_pairs"], check_and_load_s=t["check_and_load"],

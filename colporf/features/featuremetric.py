@@ -55,7 +55,7 @@ class _Problem:
     """The observations of ``rec``'s points with their windows, warps and reference descriptors."""
 
     def __init__(self, rec: pycolmap.Reconstruction, database: Path, images: ImageStore, image_ids: list[int],
-                 kconf: KeypointConfig, show_progress: bool):
+                 kconf: KeypointConfig):
         self.rec, self.image_ids, self.kconf = rec, image_ids, kconf
         pos = {i: k for k, i in enumerate(image_ids)}
         img, kp, pt, self.point_ids = [], [], [], []
@@ -78,7 +78,7 @@ class _Problem:
         self.warps = relative_warps(tracks, [shapes.get(i, np.zeros((len(xy_all[i]), 2, 2))) for i in image_ids],
                                     images.scale)
         self.radius = crop_radius(kconf)
-        self.windows, self.origin = extract_windows(images, tracks, self.uv0, self.radius, show_progress)
+        self.windows, self.origin = extract_windows(images, tracks, self.uv0, self.radius)
         self.scale = images.scale[self.img]  # full-resolution px per stored px, x and y
         self.xy0 = self.window_xy(self.uv0)
         self.usable = np.concatenate([
@@ -295,7 +295,7 @@ def featuremetric_ba(rec: pycolmap.Reconstruction, database: Path, images: Image
     report. ``database`` holds the SIFT frames of ``rec``'s keypoints (the windows' warps);
     ``images`` are the stored images, in ``image_ids`` order."""
     t0 = time.perf_counter()
-    prob = _Problem(rec, database, images, image_ids, kconf, show_progress)
+    prob = _Problem(rec, database, images, image_ids, kconf)
     blocks = list(blocks)
     c2 = kconf.cauchy ** 2
     R = np.stack([rec.images[i].cam_from_world().rotation.matrix() for i in image_ids])

@@ -22,8 +22,8 @@ budget on torch:
 - a keypoint whose window has no texture (intensity spread below ``min_contrast``), that does not
   converge, or that ends on the bound stays where it was: nothing moves without evidence.
 
-Memory: a uint8 window (29 x 29 px by default) around each tracked keypoint of the images colporf
-already holds (<= 1600 px); no dense feature map of a whole image is kept.
+Memory: a grey copy of the images colporf already holds (<= 1600 px), and a uint8 window (29 x 29 px
+by default) around each keypoint of the sub-problem being solved; no dense feature map is kept.
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ import torch
 import torch.nn.functional as F
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from tqdm import tqdm
 
 from .. import logger
 from ..cluster import HERE, Pool
@@ -208,10 +207,21 @@ def write_adjusted(source: Path, dst: Path, keypoints: dict[int, np.ndarray]) ->
     os.replace(tmp, dst)
 
 
-def _gray(images: ImageStore, k: int) -> np.ndarray:
-    w, h = images.sizes[k]
-    rgb = images.pixels[images.offsets[k]:images.offsets[k] + w * h].reshape(h, w, 3)
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+@dataclass
+class GreyImages:
+    """The stored images in grey, one flat uint8 block in :class:`ImageStore`'s layout: what keypoint
+    windows are cut from, a third of the colour images' memory."""
+
+    pixels: np.ndarray  # [sum w*h] uint8
+    offsets: np.ndarray  # [N] start of each image
+    sizes: np.ndarray  # [N x 2] stored (w, h)
+
+
+def grey_images(images: ImageStore) -> GreyImages:
+    pixels = np.empty(len(images.pixels), np.uint8)
+    for k, ((w, h), o) in enumerate(zip(images.sizes.tolist(), images.offsets.tolist())):
+        pixels[o:o + w * h] = cv2.cvtColor(images.pixels[o:o + w * h].reshape(h, w, 3), cv2.COLOR_RGB2GRAY).ravel()
+    return GreyImages(pixels, images.offsets, images.sizes)
 
 
 def crop_radius(conf: KeypointConfig) -> int:
@@ -223,30 +233,28 @@ def crop_radius(conf: KeypointConfig) -> int:
     return int(np.ceil(conf.max_offset + reach + 0.5 + 2))
 
 
-def extract_windows(images: ImageStore, tracks: Tracks, uv: np.ndarray, radius: int,
-                    show_progress: bool) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 windows [K x W x W] around every node, and each window's origin in its stored image
-    (array coordinates: pixel (col, row) has its centre at (col, row)); outside the image is edge-
-    replicated, which the contrast check and the bound keep harmless."""
-    side = 2 * radius + 1
-    windows = np.empty((len(uv), side, side), np.uint8)
-    origin = np.empty((len(uv), 2), np.int64)
-    by_image = np.argsort(tracks.image, kind="stable")
-    cuts = np.flatnonzero(np.diff(tracks.image[by_image])) + 1
-    ar = np.arange(side)
-    for nodes in tqdm(np.split(by_image, cuts), desc="keypoint windows", unit="image", disable=not show_progress,
-                      dynamic_ncols=True):
-        if not len(nodes):
-            continue
-        k = int(tracks.image[nodes[0]])
-        gray = np.pad(_gray(images, k), radius + 1, mode="edge")
-        xy = uv[nodes] / images.scale[k] - 0.5  # COLMAP coordinates -> stored array coordinates
-        o = np.floor(xy).astype(np.int64) - radius
-        origin[nodes] = o
-        rows = (o[:, 1, None] + radius + 1 + ar)[:, :, None]
-        cols = (o[:, 0, None] + radius + 1 + ar)[:, None, :]
-        windows[nodes] = gray[rows.clip(0, gray.shape[0] - 1), cols.clip(0, gray.shape[1] - 1)]
-    return windows, origin
+def window_origins(images: ImageStore, image: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
+    """[K x 2] origin, in its stored image, of the window around each keypoint ``uv`` (COLMAP
+    coordinates of image ``image``; array coordinates: pixel (col, row) has its centre at (col, row))."""
+    return np.floor(uv / images.scale[image] - 0.5).astype(np.int64) - radius
+
+
+def cut_windows(grey: GreyImages, image: np.ndarray, origin: np.ndarray, radius: int) -> np.ndarray:
+    """uint8 windows [K x W x W] at ``origin`` (:func:`window_origins`) of the images ``image``; outside
+    the image is edge-replicated, which the contrast check and the bound keep harmless. Cut where a
+    sub-problem needs them, so the windows of every tracked keypoint (2.2 GB at 1000 images) are never
+    held at once."""
+    ar = np.arange(2 * radius + 1)
+    w, h = grey.sizes[image, 0, None], grey.sizes[image, 1, None]
+    rows = np.clip(origin[:, 1, None] + ar, 0, h - 1) * w + grey.offsets[image, None]
+    cols = np.clip(origin[:, 0, None] + ar, 0, w - 1)
+    return grey.pixels[rows[:, :, None] + cols[:, None, :]]
+
+
+def extract_windows(images: ImageStore, tracks: Tracks, uv: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Windows (:func:`cut_windows`) around every node, all at once, and their origins."""
+    origin = window_origins(images, tracks.image, uv, radius)
+    return cut_windows(grey_images(images), tracks.image, origin, radius), origin
 
 
 def _gaussian(maps: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -481,7 +489,8 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
     sub = _subset(tracks, todo)
     uv = all_kp[rows[todo]]
     radius = crop_radius(conf)
-    windows, origin = extract_windows(images, sub, uv, radius, show_progress)
+    grey = grey_images(images)
+    origin = window_origins(images, sub.image, uv, radius)
     xy = uv / images.scale[sub.image] - 0.5 - origin  # node position inside its window
     warps = None if shapes is None else relative_warps(
         sub, [shapes.get(i, np.zeros((len(matches.keypoints.get(i, ())), 2, 2))) for i in image_ids], images.scale)
@@ -493,7 +502,8 @@ def adjust_keypoints(matches: Matches, shapes: dict[int, np.ndarray] | None, ima
         if last + 1 - begin >= per_chunk or last + 1 == len(uv):
             chunks.append((begin, last + 1))
             begin = last + 1
-    load = (lambda c: (windows[c[0]:c[1]], xy[c[0]:c[1]], sub.reference[c[0]:c[1]] - c[0],
+    load = (lambda c: (cut_windows(grey, sub.image[c[0]:c[1]], origin[c[0]:c[1]], radius), xy[c[0]:c[1]],
+                       sub.reference[c[0]:c[1]] - c[0],
                        None if warps is None else warps[c[0]:c[1]]))
     for k, (delta, ok) in pool.map(adjust_chunk, chunks, conf, load=load, desc="keypoint adjustment",
                                    show_progress=show_progress):
