@@ -114,6 +114,12 @@ def native_stderr_to(path: Path) -> Iterator[None]:
             os.close(saved)
 
 
+# Points-only refinements (each then completing, merging and filtering the tracks) of a triangulation no output
+# keeps. COLMAP's five were 31 s of a call on 925k observations of 300 images, one 13 s (the observations within
+# 0.01 %), and the bundle adjustment that follows refines the points again
+INTERMEDIATE_REFINEMENTS = 1
+
+
 @step("triangulation")
 def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path | None, work: Path,
                 log: Path) -> pycolmap.Reconstruction:
@@ -122,11 +128,14 @@ def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path |
 
     ``database`` must be a workspace database (never the user's): its cameras are set to the model's first, since
     COLMAP requires them to agree (a model given other intrinsics than SfM's would fail). The points' colours
-    are read from ``images_dir``; ``None`` leaves them black, for the triangulations no output keeps: COLMAP then
-    reads no image, which was a quarter of a call's time at 800x600 (2.5 against 3.4 s, the same points).
+    are read from ``images_dir``. ``None`` is for the triangulations no output keeps (each bundle adjustment
+    round's, each candidate's evidence): the points stay black, so COLMAP reads no image (a quarter of a call's
+    time at 800x600: 2.5 against 3.4 s, the same points), and COLMAP refines them, then completes, merges and
+    filters the tracks, once (:data:`INTERMEDIATE_REFINEMENTS`) instead of up to five times.
     """
     work.mkdir(parents=True, exist_ok=True)
-    if images_dir is None:  # COLMAP warns once per image it cannot read and goes on
+    intermediate = images_dir is None
+    if intermediate:  # COLMAP warns once per image it cannot read and goes on
         images_dir = work / "no-images"
         images_dir.mkdir(exist_ok=True)
     try:
@@ -141,6 +150,8 @@ def triangulate(rec: pycolmap.Reconstruction, database: Path, images_dir: Path |
         # non-reference sensor's images (0.30 -> 0.28 of a 3-camera rig's baseline, measured): poses stay
         opts = pycolmap.IncrementalPipelineOptions()
         opts.ba_refine_sensor_from_rig = False
+        if intermediate:
+            opts.ba_global_max_refinements = INTERMEDIATE_REFINEMENTS
         with native_stderr_to(log):
             return pycolmap.triangulate_points(pycolmap.Reconstruction(rec), str(database), str(images_dir), str(work),
                                                clear_points=True, options=opts)
