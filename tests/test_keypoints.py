@@ -189,7 +189,8 @@ def test_benchmark_quick_mode_and_ka_and_fba_help_the_bundled_scene(tmp_path: Pa
 def test_converged_nodes_leave_the_solve_early(monkeypatch: pytest.MonkeyPatch):
     """Pairs of windows of a smooth random texture, the second shifted by a known sub-pixel amount:
     the shifts come back, the same as when every node runs all iterations (no early stop), on well
-    under half the node-iterations."""
+    under half the node-iterations (the trial steps' descriptors). A node whose step was refused
+    keeps its normal equations: fewer Jacobians than node-iterations."""
     conf = KeypointConfig(affine=False)
     side, n = 2 * keypoints.crop_radius(conf) + 1, 400
     rng = np.random.default_rng(0)
@@ -205,27 +206,32 @@ def test_converged_nodes_leave_the_solve_early(monkeypatch: pytest.MonkeyPatch):
     start = torch.full((n, 2), (side - 1) / 2)
     ref = torch.arange(n) // 2 * 2
     movable = ref != torch.arange(n)
+    jacobian, raw = keypoints.Describer.with_jacobian, keypoints.Describer.raw
 
-    inner = keypoints.Describer.with_jacobian
+    def solve_counted() -> tuple[torch.Tensor, int, int]:
+        jacobians, trials = [], []
 
-    def solve_counted() -> tuple[torch.Tensor, int]:
-        rows = []
+        def counted_jacobian(self: keypoints.Describer, theta: torch.Tensor, h: float = 0.25):
+            jacobians.append(len(theta))
+            return jacobian(self, theta, h)
 
-        def counted(self: keypoints.Describer, theta: torch.Tensor, h: float = 0.25):
-            rows.append(len(theta))
-            return inner(self, theta, h)
+        def counted_raw(self: keypoints.Describer, theta: torch.Tensor):
+            trials.append(len(theta))
+            return raw(self, theta)
 
-        monkeypatch.setattr(keypoints.Describer, "with_jacobian", counted)
+        monkeypatch.setattr(keypoints.Describer, "with_jacobian", counted_jacobian)
+        monkeypatch.setattr(keypoints.Describer, "raw", counted_raw)
         delta, ok = keypoints.solve(keypoints.Describer(windows, conf), start, ref, movable, conf)
         assert ok[movable].float().mean() > 0.95
-        return delta, sum(rows)
+        return delta, sum(trials[2:]), sum(jacobians)  # the first two: the start's cost and the targets
 
-    early, work = solve_counted()
+    early, work, jacobians = solve_counted()
     monkeypatch.setattr(keypoints, "STEP_TOL", 0.0)
-    full, work_full = solve_counted()
+    full, work_full, _ = solve_counted()
     error = (early[1::2].double() - torch.from_numpy(shifts)).norm(dim=1)
-    print(f"shift error median {error.median():.4f} px; node-iterations {work} of {work_full};"
+    print(f"shift error median {error.median():.4f} px; node-iterations {work} of {work_full}, {jacobians} Jacobians;"
           f" max difference {(early - full).norm(dim=1).max():.5f} px")
     assert error.median() < 0.05
     assert (early - full).norm(dim=1).max() < 0.01
     assert work < 0.5 * work_full
+    assert jacobians < work

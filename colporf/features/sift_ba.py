@@ -368,8 +368,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     refine their sensor_from_rig; where rigs fix the scale, the alignment is rigid."""
     while True:
         grouped = regrouped(rec, groups)
-        grouped.update_point_3d_errors()
-        error_before = grouped.compute_mean_reprojection_error()
+        error_before = reprojection_errors(grouped)
         with native_stderr_to(log):
             # focal length and principal point first, distortion then from there (a warm start; on tank's
             # physical camera, started without distortion, freeing it still runs away and is demoted)
@@ -396,10 +395,25 @@ def bundle_adjust(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threa
     src = np.stack([out.images[i].projection_center() for i in ids])
     tgt = np.stack([rec.images[i].projection_center() for i in ids])
     out.transform(align_centres(src, tgt, robust=False, scale=not scale_fixed(rec)))
-    grouped.update_point_3d_errors()
-    logger.info("bundle adjustment: mean reprojection error %.3f -> %.3f px", error_before,
-                grouped.compute_mean_reprojection_error())
+    logger.info("bundle adjustment: mean reprojection error %s -> %s", describe_errors(error_before),
+                describe_errors(reprojection_errors(grouped)))
     return out
+
+
+# A bundle adjustment leaves a few points far off (259k points of 1000 images: 261 beyond 100 px, one at
+# 1e154 px, the poses sound), which the next triangulation drops; a mean over them says nothing
+FAR_OFF_PX = 10.0
+
+
+def reprojection_errors(rec: pycolmap.Reconstruction) -> np.ndarray:
+    """Each point's mean reprojection error (px)."""
+    rec.update_point_3d_errors()
+    return np.fromiter((p.error for p in rec.points3D.values()), np.float64, rec.num_points3D())
+
+
+def describe_errors(err: np.ndarray) -> str:
+    near = err[err <= FAR_OFF_PX]
+    return f"{near.mean() if len(near) else float('nan'):.3f} px ({len(err) - len(near)} points beyond {FAR_OFF_PX:g} px)"
 
 
 LAYOUTS = ("physical", "apart", "own")  # how COLMAP's cameras become the groups a bundle adjustment refines
