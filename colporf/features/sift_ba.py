@@ -308,8 +308,11 @@ def with_heldout_pairs(ws: Workspace, database: Path, out: Path, conf: FeatureCo
 # ceres stops once a step lowers the cost by less than this fraction (COLMAP's global BA: 0, on to the
 # gradient tolerance). The steps it leaves out barely move the result: the default refine of DTU scan65
 # 0.1283 against 0.1279 deg in 0.74x the time, of the bundled scene 0.00936 against 0.00940 deg, tank's
-# held-out Sampson 0.8000 against 0.8002 px in 0.81x the time (2026-12-19)
-BA_FUNCTION_TOLERANCE = 1e-6
+# held-out Sampson 0.8000 against 0.8002 px in 0.81x the time (2026-12-19). 1e-5 against 1e-6: one BA of
+# 1000 images' written model (1.95M observations in tracks 34 views long, 20 s an iteration) 17 against 42
+# iterations, the rotations within 0.00007 deg on average; DTU scan65 0.1276 against 0.1283 deg, the bundled
+# scene 0.0094 against 0.0093, tank 0.8002 against 0.8016 px (2026-12-25)
+BA_FUNCTION_TOLERANCE = 1e-5
 
 
 def _solve(rec: pycolmap.Reconstruction, free: str, constant: set[int], threads: int,
