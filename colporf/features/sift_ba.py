@@ -416,7 +416,8 @@ def reprojection_errors(rec: pycolmap.Reconstruction) -> np.ndarray:
 
 def describe_errors(err: np.ndarray) -> str:
     near = err[err <= FAR_OFF_PX]
-    return f"{near.mean() if len(near) else float('nan'):.3f} px ({len(err) - len(near)} points beyond {FAR_OFF_PX:g} px)"
+    mean = near.mean() if len(near) else float("nan")
+    return f"{mean:.3f} px ({len(err) - len(near)} points beyond {FAR_OFF_PX:g} px)"
 
 
 LAYOUTS = ("physical", "apart", "own")  # how COLMAP's cameras become the groups a bundle adjustment refines
