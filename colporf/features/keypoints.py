@@ -392,12 +392,13 @@ def solve(desc: Describer, start: torch.Tensor, reference: torch.Tensor, movable
         sub, th, tgt, la = desc.subset(active), theta[active], target[active], lam[active]
         renew = stale[active]
         if renew.any():
+            fresh = active[renew]
             d, J = (sub if renew.all() else sub.subset(torch.nonzero(renew)[:, 0])).with_jacobian(th[renew], h)
             r = d - tgt[renew]
             w = 1.0 / (1.0 + (r * r).sum(1) / c2)  # Cauchy IRLS weight
-            normal[active[renew]] = (J.transpose(1, 2) @ J) * w[:, None, None]
-            grad[active[renew]] = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]
-            stale[active[renew]] = False
+            normal[fresh] = (J.transpose(1, 2) @ J) * w[:, None, None]
+            grad[fresh] = (J.transpose(1, 2) @ r[..., None])[..., 0] * w[:, None]
+            stale[fresh] = False
         H, g = normal[active], grad[active]
         # isotropic damping: along an edge (one flat direction of H) the step stays small
         damp = (la * torch.diagonal(H, dim1=1, dim2=2).mean(1).clamp_min(1e-12))[:, None, None] * torch.eye(p)
