@@ -84,6 +84,20 @@ USER_TRACKS = "user_tracks"  # the feature stage on the database's own matches: 
 USER_TRACKS_MARGIN = 0.01
 
 
+# Keypoint adjustment of the database's own tracks is not run where it would have to lower their held-out
+# distances by more than this fraction for them to win (:func:`own_ka_must_gain`). What it gained there, measured:
+# 0.13 % (mouse), 0.24 % (DTU scan65), 0.66 % (bundled), 1.6 % (1000 synthetic images: 0.2697 -> 0.2654 px,
+# where they would have had to gain 12 %: 288 s of keypoint adjustment and its BA rounds for nothing)
+OWN_KA_REACH = 0.05
+
+
+def own_ka_must_gain(own: np.ndarray, before: np.ndarray) -> float:
+    """The fraction by which keypoint adjustment would have to lower the own tracks' held-out
+    distances (``own``) for :func:`own_tracks_win` to keep them over ``before``: negative where
+    they already lead by the margin."""
+    return 1.0 - (1.0 - USER_TRACKS_MARGIN) * float(before.mean()) / max(float(own.mean()), 1e-12)
+
+
 def own_tracks_win(own: np.ndarray, before: np.ndarray) -> bool:
     """Whether the held-out distances under the own tracks' cameras (``own``) beat those of the
     result they would replace (``before``, the same matches): significantly, and by at least
@@ -249,7 +263,9 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
     sanity bound. Denser first, because where the held-out pairs
     cannot tell the two apart the denser tracks were the better ones on every scene with ground
     truth (DTU scan65 0.139 against 0.168 deg, the bundled scene 0.006 against 0.009, both after
-    keypoint adjustment). Without held-out pairs it is not tried: the only other judge, the
+    keypoint adjustment). Their keypoint adjustment is left out where it would have to gain more
+    than ``OWN_KA_REACH`` for them to win (:func:`own_ka_must_gain`; the largest gain measured was
+    1.6 %). Without held-out pairs it is not tried: the only other judge, the
     database's matches, is what it fits. A failure of this optional candidate (no point
     triangulated, a non-finite result) leaves the run as it was; so does ``clock``'s refusal."""
     if not ws.heldout:
@@ -266,7 +282,14 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
         return feat, start, ev_start
     ev = evidence(own.rec, ws, log)
     entry: dict = {"layout": layout, "groups": [g.describe() for g in own.groups]}
-    if conf.keypoints.adjust:
+    d = heldout_distances({"before": start, "own_matches": own.rec}, ws.heldout)
+    must_gain = own_ka_must_gain(d["own_matches"], d["before"])
+    if conf.keypoints.adjust and must_gain > OWN_KA_REACH:
+        entry["keypoint_adjustment"] = {"kept": False, "decided_by": f"not run: it would have to lower the held-out"
+                                        f" distances by {must_gain:.1%} (more than {OWN_KA_REACH:.0%})"}
+        logger.info("keypoint adjustment of the database's own matches not run: it would have to lower their held-out"
+                    " distances by %.1f %%", 100 * must_gain)
+    elif conf.keypoints.adjust:
         folder.mkdir(exist_ok=True)
         ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids,
                                       clock, pool)

@@ -19,8 +19,8 @@ from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
 from colporf.features.evidence import Evidence, evidence, heldout_distances, significantly_lower
 from colporf.features.sift_ba import FeatureResult, adjust, bundle_adjust
-from colporf.refine import (USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, own_tracks_win, refit_all_pairs,
-                            user_tracks_stage)
+from colporf.refine import (USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, own_ka_must_gain, own_tracks_win,
+                            refit_all_pairs, user_tracks_stage)
 
 from conftest import BUNDLED
 
@@ -125,7 +125,8 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
     result of other tracks. Where those other tracks are biased (every third image's keypoints
     1.5 px off), the own matches' cameras are kept, the other stages are marked replaced, and
     the refit on all pairs takes the held-out pairs from the user's matches. Where the database's
-    own keypoints are the biased ones, they are refused and the other result stays."""
+    own keypoints are the biased ones, they are refused and the other result stays, without
+    their keypoint adjustment (they are too far behind for it to matter)."""
     rec, gt = read_model(BUNDLED / "sparse" / "0"), read_model(BUNDLED / "gt")
     conf = RefineConfig()
     err = lambda r, ws: evaluate(to_user_names(r, ws.names), gt)["rotation_deg"]["mean"]  # noqa: E731
@@ -138,7 +139,6 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
         other_db.write_bytes(ws.database.read_bytes())
         shift_keypoints(other_db if biased == "other" else ws.database, ids[::3], 1.5)
         other = adjust(ws, other_db, conf.intrinsics.mode, conf.features, log, False)
-        conf.keypoints.adjust = biased == "other"  # keypoint adjustment of the own matches: once is enough
         images = load_images(ws.rec, ids, ws.images, conf.render.max_image_size, show_progress=False)
         ev_in, ev_other = evidence(ws.rec, ws, log), evidence(other.rec, ws, log)
         stages = {"feature_stage": {"kept": True, "tracks_used": True}}
@@ -161,6 +161,9 @@ def test_the_databases_own_matches_replace_denser_tracks_only_where_the_heldout_
             assert not own["kept"] and start is other.rec and feat is other
             assert stages["feature_stage"]["kept"] and "replaced_by" not in stages["feature_stage"]
             assert own["heldout"]["sampson_px"]["own_matches"] > own["heldout"]["sampson_px"]["before"]
+            # so far behind that their keypoint adjustment could not make them win: it is not run
+            assert own["keypoint_adjustment"]["decided_by"].startswith("not run")
+            assert not (folder / USER_TRACKS / "database_ka.db").exists()
 
 
 def test_a_failing_own_matches_stage_leaves_the_run_as_it_was(tmp_path: Path, monkeypatch):
@@ -209,3 +212,15 @@ def test_the_databases_own_tracks_need_a_margin_besides_significance():
     assert significantly_lower(0.995 * before, before) and not own_tracks_win(0.995 * before, before)
     assert own_tracks_win(0.95 * before, before) is True  # a bool: it goes into report.json
     assert not own_tracks_win(before, before) and not own_tracks_win(1.05 * before, before)
+
+
+def test_what_the_own_tracks_keypoint_adjustment_would_have_to_gain():
+    """The gain that would bring the own tracks to the margin: where they win without it, none;
+    1000 synthetic images' own tracks (0.2697 against 0.2393 px) would have needed 12 %."""
+    before = np.random.default_rng(0).uniform(0.1, 0.6, 20000)
+    assert own_ka_must_gain(0.95 * before, before) < 0 and own_tracks_win(0.95 * before, before)
+    assert abs(own_ka_must_gain(before, before) - 0.01) < 1e-12
+    must = own_ka_must_gain(before * 0.2697 / 0.2393, before)
+    assert 0.12 < must < 0.13
+    assert not own_tracks_win((1 - must) * 1.001 * before * 0.2697 / 0.2393, before)
+    assert own_tracks_win((1 - must) * 0.999 * before * 0.2697 / 0.2393, before)
