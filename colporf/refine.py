@@ -282,24 +282,25 @@ def user_tracks_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, st
         return feat, start, ev_start
     ev = evidence(own.rec, ws, log)
     entry: dict = {"layout": layout, "groups": [g.describe() for g in own.groups]}
-    d = heldout_distances({"before": start, "own_matches": own.rec}, ws.heldout)
-    must_gain = own_ka_must_gain(d["own_matches"], d["before"])
-    if conf.keypoints.adjust and must_gain > OWN_KA_REACH:
-        entry["keypoint_adjustment"] = {"kept": False, "decided_by": f"not run: it would have to lower the held-out"
-                                        f" distances by {must_gain:.1%} (more than {OWN_KA_REACH:.0%})"}
-        logger.info("keypoint adjustment of the database's own matches not run: it would have to lower their held-out"
-                    " distances by %.1f %%", 100 * must_gain)
-    elif conf.keypoints.adjust:
-        folder.mkdir(exist_ok=True)
-        ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images, image_ids,
-                                      clock, pool)
-        ev_ka = evidence(ka.rec, ws, log)
-        inner: dict = {}
-        if keypoint_gate(ws, own.rec, ka.rec, ev_ka, ev, ev_in, stats, inner,
-                         "keypoint adjustment of the database's own matches"):
-            own, ev = ka, ev_ka
-        entry["keypoint_adjustment"] = inner["keypoint_adjustment"]
     d = heldout_distances({"input": ws.rec, "before": start, "own_matches": own.rec}, ws.heldout)
+    if conf.keypoints.adjust:
+        must_gain = own_ka_must_gain(d["own_matches"], d["before"])
+        if must_gain > OWN_KA_REACH:
+            entry["keypoint_adjustment"] = {"kept": False, "decided_by": f"not run: it would have to lower the"
+                                            f" held-out distances by {must_gain:.1%} (more than {OWN_KA_REACH:.0%})"}
+            logger.info("keypoint adjustment of the database's own matches not run: it would have to lower their"
+                        " held-out distances by %.1f %%", 100 * must_gain)
+        else:
+            folder.mkdir(exist_ok=True)
+            ka, stats = adjusted_features(ws, conf, own, own.rec, layout, folder, log, show_progress, images,
+                                          image_ids, clock, pool)
+            ev_ka = evidence(ka.rec, ws, log)
+            inner: dict = {}
+            if keypoint_gate(ws, own.rec, ka.rec, ev_ka, ev, ev_in, stats, inner,
+                             "keypoint adjustment of the database's own matches"):
+                own, ev = ka, ev_ka
+                d = {**d, **heldout_distances({"own_matches": own.rec}, ws.heldout)}
+            entry["keypoint_adjustment"] = inner["keypoint_adjustment"]
     kept = own_tracks_win(d["own_matches"], d["before"]) and ev.sane(ev_in)
     stages[USER_TRACKS] = {"evidence": ev.to_dict(), "kept": kept, "decided_by": "heldout",
                            "heldout_px": float(d["own_matches"].mean()) if len(d["own_matches"]) else None,
