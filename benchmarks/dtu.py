@@ -31,6 +31,12 @@ The opponent (issue 35): one pycolmap bundle adjustment of the SfM model on its 
 convergence, intrinsics freed: with the SfM's own camera and squared or Cauchy loss, and with the camera
 turned into PINHOLE (fx, fy apart); with the GT intrinsics given and kept: squared and Cauchy. The closing
 table puts colporf's U against the best freed BA and its K against the best given BA (the ratio: < 1 wins).
+
+What the calibration is worth as the judge: every model's cameras (the calibration's, the SfM's, the plain BAs',
+colporf's rows') scored on every verified match by their Sampson distance, no points fitted. On the stand-in
+(exact poses) the truth scores lowest and the fitted models 0.5-1 % above it; a reference that scores above
+the fitted models disagrees with the images by more than fitting explains. Then the first colporf row's points
+in two random halves, each bundle-adjusted alone: how far apart two estimates from halves of the evidence land.
 """
 
 from __future__ import annotations
@@ -52,8 +58,10 @@ import pycolmap
 
 from colporf import ColporfError
 from colporf.colmap.colmap_io import read_model
+from colporf.colmap.workspace import HeldOutPair
 from colporf.colmap.writer import triangulate, updated_model
 from colporf.evaluate import evaluate
+from colporf.features.evidence import heldout_distances
 from camera_models import bundle_adjust, start_params, with_model
 from scenes import BUNDLED, DTU, DTU_FULL, make_scene
 from trajectory import refine_logged, time_to
@@ -246,8 +254,9 @@ def opponent(sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera) -> dict[str,
             "BA Cauchy, GT K kept": ("given", bundle_adjust(given, False, False, False, threads=1))}
 
 
-def matches_by_name(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
-    """(name1, name2, xy1, xy2) of every verified pair, read from a copy of the database."""
+def verified_matches(db_path: Path) -> list[tuple[int, int, str, str, np.ndarray, np.ndarray]]:
+    """(id1, id2, name1, name2, xy1, xy2) of every verified pair of 15 inliers or more, read from a
+    copy of the database."""
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "database.db"
         shutil.copyfile(db_path, copy)
@@ -259,17 +268,43 @@ def matches_by_name(db_path: Path) -> list[tuple[str, str, np.ndarray, np.ndarra
                 i, j = pycolmap.pair_id_to_image_pair(pair_id)
                 inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
                 if len(inl) >= 15:
-                    out.append((names[i], names[j], db.read_keypoints(i)[inl[:, 0], :2].astype(np.float64),
+                    out.append((i, j, names[i], names[j], db.read_keypoints(i)[inl[:, 0], :2].astype(np.float64),
                                 db.read_keypoints(j)[inl[:, 1], :2].astype(np.float64)))
         finally:
             db.close()
     return out
 
 
+def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]) -> dict[str, float]:
+    """Mean Sampson distance (px, capped as colporf's held-out gate caps it) of every verified match
+    under each model's poses and cameras, no points fitted: how well each explains the images' own
+    two-view geometry. A model fitted to these matches has 6 pose parameters per image against
+    about 1400 matches per image here, so fitting alone lowers it by well under 1 %; a reference
+    farther above the fitted models than that disagrees with the images."""
+    pairs = [HeldOutPair(i, j, x1, x2) for i, j, _, _, x1, x2 in verified_matches(db_path)]
+    return {k: float(v.mean()) for k, v in heldout_distances(models, pairs).items()}
+
+
+def halves(rec: pycolmap.Reconstruction, gt_rec: pycolmap.Reconstruction, seed: int = 0) -> dict:
+    """The model's tracks split into two random halves of its points, each bundle-adjusted alone
+    (Cauchy, its camera freed): their rotation difference from each other is the estimate's own
+    noise (about twice that of the whole, which has twice the evidence), against their error from
+    the calibration."""
+    ids = np.random.default_rng(seed).permutation(sorted(rec.points3D))
+    parts = []
+    for keep in (ids[: len(ids) // 2], ids[len(ids) // 2:]):
+        part = pycolmap.Reconstruction(rec)
+        for pid in set(part.points3D) - set(keep.tolist()):
+            part.delete_point3D(pid)
+        parts.append(bundle_adjust(part, threads=1))
+    return {"half_vs_half_deg": evaluate(parts[0], parts[1])["rotation_deg"]["mean"],
+            "halves_vs_calibration_deg": [evaluate(p, gt_rec)["rotation_deg"]["mean"] for p in parts]}
+
+
 def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, shifts: np.ndarray) -> dict:
     """Median Sampson distance (px) of the verified inliers under the GT calibration, for shifts (dx, dy)
     added to the npz principal point. COLMAP's convention predicts the minimum at (0.5, 0.5)."""
-    pairs = [(gt[a], gt[b], x1, x2) for a, b, x1, x2 in matches_by_name(db_path) if a in gt and b in gt]
+    pairs = [(gt[a], gt[b], x1, x2) for _, _, a, b, x1, x2 in verified_matches(db_path) if a in gt and b in gt]
 
     def median(shift: np.ndarray) -> float:
         d = []
@@ -303,13 +338,18 @@ def shared_rotation(res: dict) -> dict:
             "without_common_deg": res["rotation_deg_without_common"]["mean"]}
 
 
+def run_dir(work: Path, key: str, iters: int | None) -> Path:
+    """Where row ``key``'s refined model is cached."""
+    return work / "runs" / f"{key}_it{'default' if iters is None else iters}"
+
+
 def run_row(key: str, iters: int | None, device: str, work: Path, data: Path, starts: dict[str, tuple[Path, Path]],
             gt_rec: pycolmap.Reconstruction, rerun: bool) -> dict:
     """One colporf refine through its Python API (cached as runs/KEY_itN[.json]), with its trajectory."""
     import torch
     from colporf.config import confs
 
-    row, out = ROWS[key], work / "runs" / f"{key}_it{'default' if iters is None else iters}"
+    row, out = ROWS[key], run_dir(work, key, iters)
     record_path = out.parent / f"{out.name}.json"
     if record_path.is_file() and out.is_dir() and not rerun:
         record = json.loads(record_path.read_text())
@@ -511,7 +551,25 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
         for d in duel:
             click.echo(f"| {d['intrinsics']} | {d['start']:.4f} | {d['best_ba']:.4f} ({d['which']}) | {d['colporf']:.4f} "
                        f"| {d['ratio']:.3f} |")
-    out = {"mode": mode, "quick": quick, "full": full, "image_size": size, "against_the_opponent": duel, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
+    outputs = {"calibration": gt_rec, **{k: rec for k, (_, rec, _) in models.items() if k != "linear init"},
+               **{f"colporf {r['row']}": read_model(run_dir(work, r["row"], iters)) for r in records}}
+    t1 = time.perf_counter()
+    images_say = against_the_images(work / "database.db", outputs)
+    ref = images_say["calibration"]
+    click.echo(f"\nthe calibration against the images ({time.perf_counter() - t1:.1f} s): mean Sampson distance of"
+               f" the {check['num_matches']} verified matches under each model's cameras, no points fitted (fitted"
+               " models gain well under 1 % by fitting alone)")
+    click.echo("| model | Sampson px | against the calibration |\n|---|---|---|")
+    for k, v in images_say.items():
+        click.echo(f"| {k} | {v:.4f} | {100 * (v / ref - 1):+.2f} % |")
+    noise = None
+    if records:
+        first = records[0]["row"]
+        noise = {"row": first, **halves(outputs[f"colporf {first}"], gt_rec)}
+        click.echo(f"colporf {first}'s points in two random halves, each bundle-adjusted alone: half against half "
+                   f"{noise['half_vs_half_deg']:.4f} deg (the whole's own noise is about half that); each half"
+                   f" against the calibration {', '.join(f'{v:.4f}' for v in noise['halves_vs_calibration_deg'])} deg")
+    out = {"mode": mode, "quick": quick, "against_the_images_px": images_say, "halves": noise, "full": full, "image_size": size, "against_the_opponent": duel, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
            "sfm_timing_s": sfm_timing, "sfm_registered": sfm.num_reg_images(), "sampson_check": check,
            "table": table, "baselines": base, "rows": records, "total_wall_s": time.perf_counter() - t0}
     for p in [work / "results.json"] + ([json_out] if json_out else []):
