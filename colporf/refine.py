@@ -333,7 +333,8 @@ def featuremetric_stage(ws: Workspace, conf: RefineConfig, feat: FeatureResult, 
     rec, stats = featuremetric_ba(feat.rec, feat.database, images, image_ids, conf.keypoints, conf.featuremetric,
                                   show_progress, intrinsics_blocks(feat.rec, feat.groups, conf.featuremetric))
     ev = evidence(rec, ws, log)
-    if keypoint_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages, "featuremetric BA", FEATUREMETRIC):
+    if keypoint_gate(ws, feat.rec, rec, ev, ev_start, ev_in, stats, stages, "featuremetric BA", FEATUREMETRIC,
+                     tie_keeps=False):
         return FeatureResult(rec, feat.database, feat.groups, feat.log, feat.adjusted), rec, ev
     return feat, feat.rec, ev_start
 
@@ -369,26 +370,31 @@ def heldout_summary(ws: Workspace, d: dict[str, np.ndarray]) -> dict:
 
 def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycolmap.Reconstruction, ev: Evidence,
                   ev_start: Evidence, ev_in: Evidence, stats: dict, stages: dict,
-                  label: str = "keypoint adjustment", name: str = "keypoint_adjustment") -> bool:
-    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) only if the held-out pairs'
-    matches agree significantly better with them than with ``start`` (a lead within the noise is a
-    tie, and a tie keeps ``start``, unlike the joint stage's gate) and the database's matches pass
-    the sanity bound. Significantly, not merely a lower mean, since 2026-12-22: on DTU scan65 at
-    1600x1200 keypoint adjustment led by 0.00005 px (0.02 %) and cost 0.0135 deg (0.1289 against
-    0.1154); at 800x600 it led by 0.0018 px and gained. Moving keypoints lowers the reprojection
-    error of the moved keypoints by construction, so that error cannot decide. The sign of the
-    held-out difference agreed with the sign of the rotation error's change in 23 of 29 benchmark
-    runs with ground truth (descriptors and settings varied on DTU scan65, the plain and the
-    bundled scene); of the others, two were gains it would refuse and four losses it would keep,
-    the largest (+0.06 deg, without the affine window correction) at 0.0004 px of held-out
-    difference. Without held-out pairs, the database check alone. The featuremetric BA's cameras
-    are judged the same way."""
+                  label: str = "keypoint adjustment", name: str = "keypoint_adjustment",
+                  tie_keeps: bool | None = None) -> bool:
+    """Keep the adjusted keypoints' cameras (recorded as stage ``name``) unless the held-out pairs'
+    matches agree significantly better with ``start``'s, or the database's matches fail the sanity
+    bound. A tie keeps the adjusted keypoints (``tie_keeps``, the default) except where ``start`` is
+    the input: replacing the user's cameras takes a significant gain. Since 2026-12-25 (a tie had
+    kept ``start`` since 2026-12-22): the held-out pairs resolve differences of 0.03 % at best, and
+    on the stand-in of the bundled scene (exact poses, `benchmarks/dtu.py --quick`) keypoint
+    adjustment tied at 0.07675 against 0.07677 px while it took the rotation error from 0.0381 to
+    0.0093 deg. The tie it had been refused on, DTU scan65 at 1600x1200 (0.0135 deg lost against
+    the calibration), is below what that judge resolves: two estimates from halves of the same
+    tracks land 0.037 deg apart, and the calibration's cameras explain the images' matches 14-18 %
+    worse than any fitted model (`dtu.py`'s check against the images). Moving keypoints lowers the
+    reprojection error of the moved keypoints by construction, so that error cannot decide.
+    Without held-out pairs, the database check alone. The featuremetric BA's cameras are judged
+    the same way, a tie keeping ``start``."""
+    tie_keeps = start is not ws.rec if tie_keeps is None else tie_keeps
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = heldout_summary(ws, d)
     if len(d["with"]) < 2:
         kept, decided_by = ev.not_worse_than(ev_start) and ev.not_worse_than(ev_in), "evidence"
     else:
-        kept, decided_by = significantly_lower(d["with"], d["without"]) and ev.sane(ev_in), "heldout"
+        better = (not significantly_lower(d["without"], d["with"]) if tie_keeps
+                  else significantly_lower(d["with"], d["without"]))
+        kept, decided_by = better and ev.sane(ev_in), "heldout"
     stages[name] = {**stats, "evidence": ev.to_dict(), "kept": kept, "decided_by": decided_by, "heldout": held}
     (logger.info if kept else logger.warning)(
         "%s %s: the held-out pairs' matches give %s px with it, %s px without; the database's matches %.3f px,"

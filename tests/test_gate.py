@@ -62,7 +62,8 @@ def test_heldout_pairs_are_out_of_the_database_and_rank_poses(tmp_path: Path):
 
 def test_keypoint_gate_keeps_only_what_the_heldout_pairs_prefer(tmp_path: Path):
     """Keypoint adjustment's cameras are kept when the held-out pairs agree better with them (the
-    SfM poses against a 0.2 deg perturbation of them) and refused otherwise, with the figures."""
+    SfM poses against a 0.2 deg perturbation of them) and refused when they agree worse, with the
+    figures. A tie keeps them, except against the input's cameras (or with ``tie_keeps`` off)."""
     rec = read_model(BUNDLED / "sparse" / "0")
     ws = build_workspace(rec, BUNDLED / "images", BUNDLED / "database.db", tmp_path / "ws", holdout=0.1)
     worse = perturb(pycolmap.Reconstruction(ws.rec), 0.2, 0.0, 0)
@@ -75,6 +76,10 @@ def test_keypoint_gate_keeps_only_what_the_heldout_pairs_prefer(tmp_path: Path):
         assert ka["kept"] is expected and ka["decided_by"] == "heldout" and ka["keypoints_moved"] == 1
         held = ka["heldout"]["sampson_px"]
         assert (held["with"] < held["without"]) is expected
+    tied = pycolmap.Reconstruction(worse)
+    assert keypoint_gate(ws, worse, tied, ev, ev, ev, stats, {})
+    assert not keypoint_gate(ws, worse, tied, ev, ev, ev, stats, {}, tie_keeps=False)
+    assert not keypoint_gate(ws, ws.rec, pycolmap.Reconstruction(ws.rec), ev, ev, ev, stats, {})
     stages = {}  # a tenth of the database's observations lost: refused whatever the held-out pairs say
     ev_lost = Evidence(ev.mean_reprojection_error_px, int(0.9 * ev.observations), ev.points)
     assert not keypoint_gate(ws, worse, ws.rec, ev_lost, ev, ev, stats, stages)
