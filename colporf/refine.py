@@ -182,9 +182,9 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
             own = adjust(ws, dense, mode, f, log, show_progress, layout="own", may_continue=clock.permits)
         if [g.free for g in own.groups] != [g.free for g in apart.groups]:
             candidates["feature_stage_own_intrinsics"] = own
-    name, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
-    # the input kept: keypoint adjustment still works on the candidate the held-out pairs rank first
-    pick = name if name != "input" else min(candidates, key=lambda k: stages[k]["heldout_px"] or 0.0)
+    name, first, evs = choose_feature_stage(ws, candidates, ev_in, stages, log)
+    # the input kept: keypoint adjustment and the own tracks still work on the candidate ranked first
+    pick = name if name != "input" else first
     stages[pick]["tracks_used"] = True
     feat = candidates[pick]
     start, ev_start = (feat.rec, evs[name]) if name != "input" else (ws.rec, ev_in)
@@ -202,22 +202,28 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
 
 
 def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev_in: Evidence, stages: dict,
-                         log: Path) -> tuple[str, dict[str, Evidence]]:
-    """The candidate whose cameras the held-out pairs' matches agree with best, if significantly
-    better than the input's (else "input"). Candidates come in order of freedom (shared cameras
-    first): a later one replaces an earlier only if significantly better, so a tie keeps the
-    camera model with fewer parameters. Candidates that fail the database's sanity bound
-    (:meth:`Evidence.sane`) are out. Without held-out pairs, the first candidate not worse than
-    the input on the database's matches. Each candidate's figures go into ``stages``."""
+                         log: Path) -> tuple[str, str, dict[str, Evidence]]:
+    """The candidate ranked first, if its cameras the held-out pairs' matches agree with
+    significantly better than with the input's (else "input"); the candidate ranked first; their
+    evidence. Candidates come in order of freedom (shared cameras first): a later one replaces an
+    earlier only if significantly better, so a tie keeps the camera model with fewer parameters.
+    The ranking holds where the input is kept too, since 2026-12-25 (before, the lowest mean: on
+    tank with a tenth of its pairs deleted, every image's own intrinsics at 1.0493 px against the
+    shared camera's 1.0529 sent the database's own tracks into the worse layout). Candidates that
+    fail the database's sanity bound (:meth:`Evidence.sane`) are out, unless all do. Without
+    held-out pairs, the first candidate not worse than the input on the database's matches. Each
+    candidate's figures go into ``stages``."""
     evs = {k: evidence(c.rec, ws, log) for k, c in candidates.items()}
     d = heldout_distances({"input": ws.rec, **{k: c.rec for k, c in candidates.items()}}, ws.heldout)
     judged = len(d["input"]) >= 2
+    first = next(iter(candidates))
     if judged:
         best = None
         for k in (k for k in candidates if evs[k].sane(ev_in)):
             if best is None or significantly_lower(d[k], d[best]):
                 best = k
         chosen = best if best is not None and significantly_lower(d[best], d["input"]) else "input"
+        first = best or first
     else:
         chosen = next((k for k in candidates if evs[k].not_worse_than(ev_in)), "input")
     stages.setdefault("input", {"evidence": ev_in.to_dict(), "kept": True})["heldout_px"] = (
@@ -230,7 +236,7 @@ def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev
         "feature stage: %s kept; held-out Sampson %s px (input %s)", chosen.replace("_", " "),
         ", ".join(f"{CANDIDATES[k]} {stages[k]['heldout_px']:.4f}"
                   if judged else k for k in candidates), f"{stages['input']['heldout_px']:.4f}" if judged else "-")
-    return chosen, evs
+    return chosen, first, evs
 
 
 @step("keypoint adjustment")
@@ -374,18 +380,18 @@ def keypoint_gate(ws: Workspace, start: pycolmap.Reconstruction, adjusted: pycol
                   tie_keeps: bool | None = None) -> bool:
     """Keep the adjusted keypoints' cameras (recorded as stage ``name``) unless the held-out pairs'
     matches agree significantly better with ``start``'s, or the database's matches fail the sanity
-    bound. A tie keeps the adjusted keypoints (``tie_keeps``, the default) except where ``start`` is
-    the input: replacing the user's cameras takes a significant gain. Since 2026-12-25 (a tie had
-    kept ``start`` since 2026-12-22): the held-out pairs resolve differences of 0.03 % at best, and
-    on the stand-in of the bundled scene (exact poses, `benchmarks/dtu.py --quick`) keypoint
-    adjustment tied at 0.07675 against 0.07677 px while it took the rotation error from 0.0381 to
-    0.0093 deg. The tie it had been refused on, DTU scan65 at 1600x1200 (0.0135 deg lost against
-    the calibration), is below what that judge resolves: two estimates from halves of the same
-    tracks land 0.037 deg apart, and the calibration's cameras explain the images' matches 14-18 %
-    worse than any fitted model (`dtu.py`'s check against the images). Moving keypoints lowers the
+    bound. Where ``start`` is the input's cameras (or ``tie_keeps`` is off, as for the featuremetric
+    BA), only if they agree significantly better with the adjusted ones: replacing the user's
+    cameras takes a significant gain. A tie keeps the adjustment since 2026-12-25. On the synthetic
+    scenes, whose poses are exact, it tied and was worth 0.0381 -> 0.0093 deg (the bundled scene's
+    stand-in, ``benchmarks/dtu.py --quick``), 0.0090 -> 0.0052 with the intrinsics given, and
+    0.432 -> 0.195 on the plain scene (the own tracks' adjustment, which then beat the input); it
+    lost 0.111 -> 0.122 on the plain scene with its intrinsics given. On DTU scan65 at 1600x1200 it
+    ties (0.02 %) and moves the error against the calibration from 0.114 to 0.128 deg, in a
+    direction the images do not see (both explain every verified match alike), judged by a
+    calibration the images reject by 14-18 % (docs/measurements.md). Moving keypoints lowers the
     reprojection error of the moved keypoints by construction, so that error cannot decide.
-    Without held-out pairs, the database check alone. The featuremetric BA's cameras are judged
-    the same way, a tie keeping ``start``."""
+    Without held-out pairs, the database check alone."""
     tie_keeps = start is not ws.rec if tie_keeps is None else tie_keeps
     d = heldout_distances({"without": start, "with": adjusted}, ws.heldout)
     held = heldout_summary(ws, d)

@@ -119,7 +119,7 @@ def test_heldout_pairs_refuse_a_stage_that_fits_its_own_matches_better_and_the_t
     assert ev.not_worse_than(ev_in) and ev.sane(ev_in)  # fits its own matches better
     assert err["biased"] > err["input"] + 0.05  # and the truth worse
     stages = {"input": {"kept": True}}
-    chosen, _ = choose_feature_stage(ws, {"feature_stage": FeatureResult(biased, ws.database, groups)}, ev_in,
+    chosen, _, _ = choose_feature_stage(ws, {"feature_stage": FeatureResult(biased, ws.database, groups)}, ev_in,
                                      stages, log)
     assert chosen == "input" and stages["feature_stage"]["kept"] is False
     assert stages["feature_stage"]["heldout_px"] > stages["input"]["heldout_px"]

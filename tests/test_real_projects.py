@@ -122,7 +122,7 @@ def test_overfitted_cameras_per_image_are_refined_as_one_camera(tmp_path: Path):
     assert np.abs(cam.params[1:3] - TRUE.params[2:4]).max() < 1.0
     assert err[True] < 0.7 * err[False]
     stages = {"input": {"kept": True}}
-    chosen, _ = choose_feature_stage(ws, {"feature_stage": results[True], "feature_stage_cameras_apart":
+    chosen, _, _ = choose_feature_stage(ws, {"feature_stage": results[True], "feature_stage_cameras_apart":
                                           results[False]}, evidence(ws.rec, ws, log), stages, log)
     assert chosen == "feature_stage"
     assert stages["feature_stage"]["heldout_px"] < stages["feature_stage_cameras_apart"]["heldout_px"]
