@@ -34,7 +34,7 @@ table puts colporf's U against the best freed BA and its K against the best give
 
 What the calibration is worth as the judge: every model's cameras (the calibration's, the SfM's, the plain BAs',
 colporf's rows') scored on every verified match by their Sampson distance, no points fitted. On the stand-in
-(exact poses) the truth scores lowest and the fitted models 0.5-1 % above it; a reference that scores above
+(exact poses) the truth scores lowest and the fitted models 0.1-1.1 % above it; a reference that scores above
 the fitted models disagrees with the images by more than fitting explains. Then the first colporf row's points
 in two random halves, each bundle-adjusted alone: how far apart two estimates from halves of the evidence land.
 """
@@ -279,8 +279,8 @@ def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]
     """Mean Sampson distance (px, capped as colporf's held-out gate caps it) of every verified match
     under each model's poses and cameras, no points fitted: how well each explains the images' own
     two-view geometry. A model fitted to these matches has 6 pose parameters per image against
-    about 1400 matches per image here, so fitting alone lowers it by well under 1 %; a reference
-    farther above the fitted models than that disagrees with the images."""
+    1400 (scan65 at 800x600) to 3600 (1600x1200) matches per image, so fitting alone lowers it by
+    well under 1 %; a reference farther above the fitted models than that disagrees with the images."""
     pairs = [HeldOutPair(i, j, x1, x2) for i, j, _, _, x1, x2 in verified_matches(db_path)]
     return {k: float(v.mean()) for k, v in heldout_distances(models, pairs).items()}
 
@@ -569,7 +569,8 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
         click.echo(f"colporf {first}'s points in two random halves, each bundle-adjusted alone: half against half "
                    f"{noise['half_vs_half_deg']:.4f} deg (the whole's own noise is about half that); each half"
                    f" against the calibration {', '.join(f'{v:.4f}' for v in noise['halves_vs_calibration_deg'])} deg")
-    out = {"mode": mode, "quick": quick, "against_the_images_px": images_say, "halves": noise, "full": full, "image_size": size, "against_the_opponent": duel, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
+    out = {"mode": mode, "quick": quick, "full": full, "image_size": size, "against_the_opponent": duel, "iters": iters, "device": device, "torch_threads": torch.get_num_threads(),
+           "against_the_images_px": images_say, "halves": noise,
            "sfm_timing_s": sfm_timing, "sfm_registered": sfm.num_reg_images(), "sampson_check": check,
            "table": table, "baselines": base, "rows": records, "total_wall_s": time.perf_counter() - t0}
     for p in [work / "results.json"] + ([json_out] if json_out else []):
