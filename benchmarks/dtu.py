@@ -5,6 +5,7 @@
     python benchmarks/dtu.py --rows U,K         # the opponent's table (below) at 800x600
     python benchmarks/dtu.py --full --rows U,K  # the same at the paper's resolution, 1600x1200 (../shared/data/dtu_scan65_full)
     python benchmarks/dtu.py --quick --work /tmp/dq   # the same rows on a stand-in, 20 iterations (seconds)
+    python benchmarks/dtu.py --scene /tmp/colporf-plain --rows U,K --work /tmp/dp   # the plain scene's table
     python benchmarks/dtu.py --rows U,P1,P2,P3,P4,P4F,L4,L4F --iters 1000 --threads 2
 
 Rows: U is the user's command (colporf defaults from the SfM model); K the same with the GT PINHOLE put into
@@ -140,11 +141,12 @@ def pinhole(K: np.ndarray, camera_id: int, size: tuple[int, int]) -> pycolmap.Ca
     return pycolmap.Camera(model="PINHOLE", width=size[0], height=size[1], params=params, camera_id=camera_id)
 
 
-def write_standin(dest: Path) -> Path:
-    """The bundled scene in DTU's layout (see the module docstring); built once."""
+def write_standin(dest: Path, scene: Path = BUNDLED) -> Path:
+    """``scene`` (the bundled scene's layout: images/, gt/) in DTU's layout (see the module
+    docstring); built once. Masks only for the bundled scene, whose geometry the tracer holds."""
     if (dest / "mask").is_dir():
         return dest
-    ms, scene, tmp = make_scene(), BUNDLED, dest.with_name(dest.name + ".tmp")
+    ms, tmp = make_scene(), dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images").mkdir(parents=True)
     (tmp / "mask").mkdir()
@@ -163,6 +165,8 @@ def write_standin(dest: Path) -> Path:
         K2 = np.diag([2.0, 2.0, 1.0]) @ K2
         lin[f"world_mat_{i}"] = np.vstack([K2 @ np.c_[noise @ R, noise @ t], [0, 0, 0, 1]])
         shutil.copyfile(scene / "images" / im.name, tmp / "images" / f"{i:06d}.png")
+        if scene != BUNDLED:
+            continue
         col, row = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
         rays = cam.cam_from_img(np.c_[col.ravel(), row.ravel()])
         d = np.c_[rays, np.ones(len(rays))] @ R  # world directions (R^T applied to each row)
@@ -275,14 +279,18 @@ def verified_matches(db_path: Path) -> list[tuple[int, int, str, str, np.ndarray
     return out
 
 
-def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]) -> dict[str, float]:
+def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]) -> tuple[dict[str, float], int, int]:
     """Mean Sampson distance (px, capped as colporf's held-out gate caps it) of every verified match
     under each model's poses and cameras, no points fitted: how well each explains the images' own
     two-view geometry. A model fitted to these matches has 6 pose parameters per image against
     1400 (scan65 at 800x600) to 3600 (1600x1200) matches per image, so fitting alone lowers it by
-    well under 1 %; a reference farther above the fitted models than that disagrees with the images."""
-    pairs = [HeldOutPair(i, j, x1, x2) for i, j, _, _, x1, x2 in verified_matches(db_path)]
-    return {k: float(v.mean()) for k, v in heldout_distances(models, pairs).items()}
+    well under 1 %; a reference farther above the fitted models than that disagrees with the images.
+    Pairs of images that some model leaves unposed are left out. Returns the means, the images
+    scored and the matches scored."""
+    posed = set.intersection(*({i for i, im in m.images.items() if im.has_pose} for m in models.values()))
+    pairs = [HeldOutPair(i, j, x1, x2) for i, j, _, _, x1, x2 in verified_matches(db_path) if {i, j} <= posed]
+    d = heldout_distances(models, pairs)
+    return {k: float(v.mean()) for k, v in d.items()}, len(posed), len(next(iter(d.values())))
 
 
 def halves(rec: pycolmap.Reconstruction, gt_rec: pycolmap.Reconstruction, seed: int = 0) -> dict:
@@ -446,7 +454,7 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
 
 @click.command()
 @click.option("--work", type=click.Path(path_type=Path), help="Scratch folder (default /tmp/colporf-dtu65, with --full "
-              "/tmp/colporf-dtu65-full).")
+              "/tmp/colporf-dtu65-full, on a stand-in /tmp/colporf-standin-NAME).")
 @click.option("--full", is_flag=True, help=f"The 1600x1200 images ({DTU_FULL}) instead of the 800x600 ones.")
 @click.option("--rows", "rows_arg", help=f"Comma list of {','.join(ROWS)}, or 'none' (baselines only). "
               f"Default: all; --short, --quick: {','.join(QUICK_ROWS)}.")
@@ -458,10 +466,14 @@ def plot(rows: list[dict], base: dict, path: Path, title: str) -> None:
               "colporf ~10x slower.")
 @click.option("--short", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {SHORT_ITERS} iterations.")
 @click.option("--quick", is_flag=True, help=f"Rows {','.join(QUICK_ROWS)} at {QUICK_ITERS} iterations, on the stand-in.")
+@click.option("--scene", "scene_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A synthetic scene in the bundled scene's layout (images/, gt/) as the stand-in, e.g. "
+              "benchmarks/plain_scene.py's output; default with --quick: the bundled scene. Without --quick, "
+              "the rows asked for at colporf's default budget.")
 @click.option("--rerun", is_flag=True, help="Ignore cached colporf runs.")
 @click.option("--json-out", type=click.Path(path_type=Path), help="Also write the results here.")
 def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None, device: str, threads: int, short: bool,
-         quick: bool, rerun: bool, json_out: Path | None) -> None:
+         quick: bool, scene_dir: Path | None, rerun: bool, json_out: Path | None) -> None:
     """DTU scan65: COLMAP, BA baselines and colporf rows against the calibration (mean errors)."""
     import torch
     from colporf.cli import setup_logging
@@ -475,14 +487,16 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     if bad := [k for k in keys if k not in ROWS]:
         raise click.BadParameter(f"unknown rows {bad}; choose from {list(ROWS)}", param_hint="--rows")
     iters = iters or (QUICK_ITERS if quick else SHORT_ITERS if short else None)  # None: colporf's default
-    if quick and full:
-        raise click.UsageError("--quick runs on the stand-in; leave out --full")
-    work = work or Path("/tmp/colporf-dtu65-full" if full else "/tmp/colporf-dtu65")
-    data = write_standin(work / "standin") if quick else DTU_FULL if full else DTU
+    if (quick or scene_dir) and full:
+        raise click.UsageError("--quick and --scene run on a stand-in; leave out --full")
+    standin = scene_dir or (BUNDLED if quick else None)
+    work = work or Path(f"/tmp/colporf-standin-{standin.name}" if standin else
+                        "/tmp/colporf-dtu65-full" if full else "/tmp/colporf-dtu65")
+    data = write_standin(work / "standin", standin) if standin else DTU_FULL if full else DTU
     # the calibration at the images' own size: the 800x600 copy has its own file, the full-size one the original
     calibration, linear_half = ("cameras.npz", False) if full else ("cameras_800x600.npz", True)
     budget = "colporf's default budget" if iters is None else f"{iters} iterations each"
-    mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode: rows {','.join(keys) or 'none'} at {budget}"
+    mode = f"{'QUICK (stand-in)' if quick else 'SHORT' if short else 'full'} mode{f' on {standin}' if standin else ''}: rows {','.join(keys) or 'none'} at {budget}"
     click.echo(f"== {mode} (default on {device}: {joint_budget(confs['default'](), pick_device(device).type)} iterations after the"
                f" feature stage; short budgets are not converged)")
 
@@ -533,7 +547,7 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
                        f" {r['per_iteration_ms']:.0f} ms/iter")
 
     size = "x".join(map(str, image_size(data)))
-    click.echo(f"\n{'stand-in' if quick else 'DTU scan65'} at {size}, {sfm.num_reg_images()}/{len(gt_cal)} images "
+    click.echo(f"\n{f'stand-in {standin.name}' if standin else 'DTU scan65'} at {size}, {sfm.num_reg_images()}/{len(gt_cal)} images "
                f"registered; {mode}")
     click.echo("(shared: the rotation every camera shares against the calibration once the centres are aligned;"
                " rest: the mean without it)")
@@ -554,11 +568,12 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     outputs = {"calibration": gt_rec, **{k: rec for k, (_, rec, _) in models.items() if k != "linear init"},
                **{f"colporf {r['row']}": read_model(run_dir(work, r["row"], iters)) for r in records}}
     t1 = time.perf_counter()
-    images_say = against_the_images(work / "database.db", outputs)
+    images_say, num_images, num_matches = against_the_images(work / "database.db", outputs)
     ref = images_say["calibration"]
     click.echo(f"\nthe calibration against the images ({time.perf_counter() - t1:.1f} s): mean Sampson distance of"
-               f" the {check['num_matches']} verified matches under each model's cameras, no points fitted (fitted"
-               " models gain well under 1 % by fitting alone)")
+               f" the {num_matches} verified matches of the {num_images} images every model poses, under each"
+               f" model's cameras, no points fitted (a fitted model: about {6 * num_images} pose parameters against"
+               " those matches)")
     click.echo("| model | Sampson px | against the calibration |\n|---|---|---|")
     for k, v in images_say.items():
         click.echo(f"| {k} | {v:.4f} | {100 * (v / ref - 1):+.2f} % |")
