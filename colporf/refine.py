@@ -203,10 +203,11 @@ def feature_stage(ws: Workspace, conf: RefineConfig, ev_in: Evidence, stages: di
 
 def choose_feature_stage(ws: Workspace, candidates: dict[str, FeatureResult], ev_in: Evidence, stages: dict,
                          log: Path) -> tuple[str, str, dict[str, Evidence]]:
-    """The candidate ranked first, if its cameras the held-out pairs' matches agree with
-    significantly better than with the input's (else "input"); the candidate ranked first; their
-    evidence. Candidates come in order of freedom (shared cameras first): a later one replaces an
-    earlier only if significantly better, so a tie keeps the camera model with fewer parameters.
+    """(The decision, the candidate ranked first, each candidate's evidence.) The decision is the
+    candidate ranked first where the held-out pairs' matches agree significantly better with its
+    cameras than with the input's, else "input". Candidates come in order of freedom (shared
+    cameras first): a later one ranks above an earlier only if significantly better, so a tie
+    keeps the camera model with fewer parameters.
     The ranking holds where the input is kept too, since 2026-12-25 (before, the lowest mean: on
     tank with a tenth of its pairs deleted, every image's own intrinsics at 1.0493 px against the
     shared camera's 1.0529 sent the database's own tracks into the worse layout). Candidates that

@@ -229,3 +229,28 @@ def test_what_the_own_tracks_keypoint_adjustment_would_have_to_gain():
     assert 0.12 < must < 0.13
     assert not own_tracks_win((1 - must) * 1.001 * before * 0.2697 / 0.2393, before)
     assert own_tracks_win((1 - must) * 0.999 * before * 0.2697 / 0.2393, before)
+
+
+def test_where_the_input_is_kept_the_candidate_ranked_first_keeps_fewer_parameters(monkeypatch):
+    """Every candidate refused: the one ranked first (which keypoint adjustment and the database's
+    own tracks then work on) is the first in order of freedom unless a later one is significantly
+    better, not merely the lowest mean (tank with a tenth of its pairs deleted: 1.0493 against
+    1.0529 px sent the own tracks into per-image intrinsics)."""
+    import types
+    import colporf.refine as cref
+
+    rng = np.random.default_rng(0)
+    base = 1.0 + rng.exponential(0.5, 4000)
+    noise = rng.normal(0.0, 0.3, 4000)
+    noise -= noise.mean()
+    for apart, ranked in ((base - 0.003 + noise, "feature_stage"),  # lower mean, within the noise
+                          (base - 0.2 + 0.1 * noise, "feature_stage_cameras_apart")):  # significantly lower
+        dist = {"input": base - 0.5, "feature_stage": base, "feature_stage_cameras_apart": apart}
+        assert apart.mean() < base.mean()
+        monkeypatch.setattr(cref, "heldout_distances", lambda recs, heldout, d=dist: {k: d[k] for k in recs})
+        monkeypatch.setattr(cref, "evidence", lambda rec, ws, log: Evidence(0.5, 1000, 100))
+        ws = types.SimpleNamespace(rec="input cameras", heldout=[])
+        candidates = {k: FeatureResult(k, Path("db"), []) for k in ("feature_stage", "feature_stage_cameras_apart")}
+        stages: dict = {}
+        chosen, first, _ = choose_feature_stage(ws, candidates, Evidence(0.5, 1000, 100), stages, Path("log"))
+        assert chosen == "input" and first == ranked
