@@ -46,7 +46,6 @@ import json
 import resource
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,7 +57,7 @@ import numpy as np
 import pycolmap
 
 from colporf import ColporfError
-from colporf.colmap.colmap_io import read_model
+from colporf.colmap.colmap_io import read_matches, read_model
 from colporf.colmap.workspace import HeldOutPair
 from colporf.colmap.writer import triangulate, updated_model
 from colporf.evaluate import evaluate
@@ -258,25 +257,10 @@ def opponent(sfm: pycolmap.Reconstruction, gt_cam: pycolmap.Camera) -> dict[str,
             "BA Cauchy, GT K kept": ("given", bundle_adjust(given, False, False, False, threads=1))}
 
 
-def verified_matches(db_path: Path) -> list[tuple[int, int, str, str, np.ndarray, np.ndarray]]:
-    """(id1, id2, name1, name2, xy1, xy2) of every verified pair of 15 inliers or more, read from a
-    copy of the database."""
-    with tempfile.TemporaryDirectory() as tmp:
-        copy = Path(tmp) / "database.db"
-        shutil.copyfile(db_path, copy)
-        db = pycolmap.Database.open(str(copy))
-        try:
-            names = {im.image_id: im.name for im in db.read_all_images()}
-            out = []
-            for pair_id, geom in zip(*db.read_two_view_geometries()):
-                i, j = pycolmap.pair_id_to_image_pair(pair_id)
-                inl = np.asarray(geom.inlier_matches).reshape(-1, 2)
-                if len(inl) >= 15:
-                    out.append((i, j, names[i], names[j], db.read_keypoints(i)[inl[:, 0], :2].astype(np.float64),
-                                db.read_keypoints(j)[inl[:, 1], :2].astype(np.float64)))
-        finally:
-            db.close()
-    return out
+def verified_matches(db_path: Path, image_ids: list[int]) -> list[HeldOutPair]:
+    """The inlier keypoints of every verified pair between ``image_ids`` (colporf's reader)."""
+    m = read_matches(db_path, image_ids)
+    return [HeldOutPair(i, j, m.keypoints[i][k[:, 0]], m.keypoints[j][k[:, 1]]) for (i, j), k in zip(m.pairs, m.index)]
 
 
 def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]) -> tuple[dict[str, float], int, int]:
@@ -288,8 +272,7 @@ def against_the_images(db_path: Path, models: dict[str, pycolmap.Reconstruction]
     Pairs of images that some model leaves unposed are left out. Returns the means, the images
     scored and the matches scored."""
     posed = set.intersection(*({i for i, im in m.images.items() if im.has_pose} for m in models.values()))
-    pairs = [HeldOutPair(i, j, x1, x2) for i, j, _, _, x1, x2 in verified_matches(db_path) if {i, j} <= posed]
-    d = heldout_distances(models, pairs)
+    d = heldout_distances(models, verified_matches(db_path, sorted(posed)))
     return {k: float(v.mean()) for k, v in d.items()}, len(posed), len(next(iter(d.values())))
 
 
@@ -312,7 +295,9 @@ def halves(rec: pycolmap.Reconstruction, gt_rec: pycolmap.Reconstruction, seed: 
 def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, shifts: np.ndarray) -> dict:
     """Median Sampson distance (px) of the verified inliers under the GT calibration, for shifts (dx, dy)
     added to the npz principal point. COLMAP's convention predicts the minimum at (0.5, 0.5)."""
-    pairs = [(gt[a], gt[b], x1, x2) for _, _, a, b, x1, x2 in verified_matches(db_path) if a in gt and b in gt]
+    names = {i: im.name for i, im in gt_rec.images.items()}
+    pairs = [(gt[names[p.image_id1]], gt[names[p.image_id2]], p.uv1, p.uv2)
+             for p in verified_matches(db_path, sorted(i for i, n in names.items() if n in gt))]
 
     def median(shift: np.ndarray) -> float:
         d = []
