@@ -5,6 +5,11 @@ background, rendered by examples/make_scene.py's ray tracer, with COLMAP SfM run
 
     python benchmarks/plain_scene.py [OUT]      # default /tmp/colporf-plain
     python benchmarks/plain_scene.py --quick /tmp/pq   # one ray per pixel (4x faster render, noisier)
+    python benchmarks/plain_scene.py --seed 2 /tmp/colporf-plain2   # another jitter of the views and texture
+
+Seeds 0, 2 and 4 register (19, 18, 18 of 24 views on 2026-12-25); 1 and 3 stop with "SfM did not
+register enough images". The seeds give weak scenes with exact poses on which a decision rule can
+be judged on more than one draw of the noise (docs/measurements.md, 2026-12-25).
 
 Writes OUT/{images, gt, sparse/0, database.db} like examples/scene.
 """
@@ -56,8 +61,10 @@ def textures(rng: np.random.Generator) -> tuple:
 @click.command()
 @click.argument("out", type=click.Path(path_type=Path), default=Path("/tmp/colporf-plain"))
 @click.option("--quick", is_flag=True, help="One ray per pixel instead of 2x2 (benchmarks/quick.py).")
-def main(out: Path, quick: bool) -> None:
-    ms.trace = trace
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="The views' jitter, the texture and the SfM's seed (0: the scene every figure here used).")
+def main(out: Path, quick: bool, seed: int) -> None:
+    ms.trace, ms.SEED = trace, seed
     ms.W, ms.H, ms.S = 640, 480, 1 if quick else 2  # twice the bundled size: at 320 x 240 SfM cannot register it
     ms.FX = ms.FY = 600.0
     ms.CX, ms.CY = ms.W / 2 + 3.0, ms.H / 2 - 2.0
