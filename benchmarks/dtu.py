@@ -61,7 +61,7 @@ from colporf.colmap.colmap_io import read_matches, read_model
 from colporf.colmap.workspace import HeldOutPair
 from colporf.colmap.writer import triangulate, updated_model
 from colporf.evaluate import evaluate
-from colporf.features.evidence import heldout_distances
+from colporf.features.evidence import heldout_distances, point_halves
 from camera_models import bundle_adjust, start_params, with_model
 from scenes import BUNDLED, DTU, DTU_FULL, make_scene
 from trajectory import refine_logged, time_to
@@ -281,13 +281,7 @@ def halves(rec: pycolmap.Reconstruction, gt_rec: pycolmap.Reconstruction, seed: 
     (Cauchy, its camera freed): their rotation difference from each other is the estimate's own
     noise (about twice that of the whole, which has twice the evidence), against their error from
     the calibration."""
-    ids = np.random.default_rng(seed).permutation(sorted(rec.points3D))
-    parts = []
-    for keep in (ids[: len(ids) // 2], ids[len(ids) // 2:]):
-        part = pycolmap.Reconstruction(rec)
-        for pid in set(part.points3D) - set(keep.tolist()):
-            part.delete_point3D(pid)
-        parts.append(bundle_adjust(part, threads=1))
+    parts = [bundle_adjust(part, threads=1) for part in point_halves(rec, seed)]
     return {"half_vs_half_deg": evaluate(parts[0], parts[1])["rotation_deg"]["mean"],
             "halves_vs_calibration_deg": [evaluate(p, gt_rec)["rotation_deg"]["mean"] for p in parts]}
 

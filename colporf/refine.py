@@ -36,7 +36,7 @@ from .colmap.workspace import Workspace, build_workspace, to_user_names, with_us
 from .colmap.writer import (align_centres, check_finite, refined_camera, sim3_apply, to_world, triangulate,
                             updated_model)
 from .config import RefineConfig, joint_budget, validate
-from .features.evidence import Evidence, evidence, heldout_distances, significantly_lower
+from .features.evidence import Evidence, evidence, heldout_distances, own_noise, significantly_lower
 from .features.featuremetric import featuremetric_ba, intrinsics_blocks
 from .features.keypoints import adjust_keypoints, read_shapes, write_adjusted
 from .features.sift_ba import FeatureResult, adjust, camera_groups, densify, with_heldout_pairs
@@ -112,7 +112,7 @@ CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart
 # (Clock.unit). Measured, per unit: the bundled scene (4.5 s) KA and its BA 2.0, the database's own tracks
 # with KA 3.1, the refit 2.4; tank at 4000x3000 (57 s) 1.5 and 1.2; another camera layout repeats the unit
 STEP_UNITS = {"feature_stage_cameras_apart": 1.0, "feature_stage_own_intrinsics": 1.0, "keypoint_adjustment": 2.0,
-              USER_TRACKS: 3.0, "refit_all_pairs": 3.0}
+              USER_TRACKS: 3.0, "refit_all_pairs": 3.0, "own_noise": 1.0}
 
 
 @dataclasses.dataclass
@@ -691,6 +691,13 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     logger.info("re-triangulating the points with the refined cameras")
     final = to_user_names(triangulate(chosen, feat.database, ws.images, ws.root / "triangulation", log), ws.names)
     check_finite(final, "the final triangulation")
+    noise = None
+    if final.num_points3D() >= 2 and clock.allows("own_noise", stages):
+        t = time.perf_counter()
+        noise = own_noise(final, feat.groups, conf.features.threads, log)
+        timings["own_noise"] = time.perf_counter() - t
+        logger.info("own noise: the output's points in two random halves, each bundle-adjusted alone, land %.4f deg"
+                    " apart (the whole's own noise about %.4f deg)", noise["halves_apart_deg"], noise["noise_deg"])
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
     # the cameras decided before any refit (the refit has seen the held-out pairs), as the joint gate scored them
@@ -702,7 +709,7 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     timings["total"] = time.perf_counter() - t0
     result, sim, norm = (joint.result, joint.sim, joint.scene.norm) if joint is not None else (None, None, None)
     report = make_report(conf, image_ids, num_pairs, rec, to_user_names(start, ws.names), final, result,
-                         sim, norm, feat, stages, timings, device, held, regrouped)
+                         sim, norm, feat, stages, timings, device, held, regrouped, noise)
     report["resumed"] = resumed
     report["profile"] = recorded()  # what ran in this process: a resumed run's saved steps are not in it
     (out / "report.json").write_text(json.dumps(report, indent=1))

@@ -67,7 +67,8 @@ STAGE_NAMES = {"feature_stage": "feature stage (physical cameras shared)",
                "feature_stage_own_intrinsics": "feature stage (cameras apart, own intrinsics)",
                "keypoint_adjustment": "keypoint adjustment", "joint_stage": "joint stage",
                "user_tracks": "feature stage on the database's own matches",
-               "featuremetric_ba": "featuremetric bundle adjustment", "refit_all_pairs": "refit on all pairs"}
+               "featuremetric_ba": "featuremetric bundle adjustment", "refit_all_pairs": "refit on all pairs",
+               "own_noise": "the own-noise check"}
 
 
 NOT_RUN_FOR_TIME = "not run: time budget"  # a stage's decided_by where the run's time budget left it out
@@ -90,18 +91,22 @@ def summary_line(summary: dict) -> str:
         if groups else "")
     skipped = summary.get("not_run_for_time", [])
     timed_out = f"; not run for the time budget: {', '.join(STAGE_NAMES.get(k, k) for k in skipped)}" if skipped else ""
+    noise = summary.get("own_noise")
+    noise_txt = f"; own noise about {noise['noise_deg']:.3f} deg" if noise else ""
     return (f"kept: {kept}; {held_txt}; rotation change mean {summary['mean_rotation_change_deg']:.3f} / max"
-            f" {summary['max_rotation_change_deg']:.3f} deg{regroup}{timed_out}")
+            f" {summary['max_rotation_change_deg']:.3f} deg{noise_txt}{regroup}{timed_out}")
 
 
 def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolmap.Reconstruction,
                 start: pycolmap.Reconstruction, final: pycolmap.Reconstruction, result: TrainResult | None,
                 sim: pycolmap.Sim3d | None, norm: Normalisation | None, feat: FeatureResult, stages: dict,
-                timings: dict, device: torch.device, heldout: dict, regrouped: list[dict]) -> dict:
+                timings: dict, device: torch.device, heldout: dict, regrouped: list[dict],
+                noise: dict | None = None) -> dict:
     """Everything a person needs to check a run: what each stage changed and whether it was kept
     (with its evidence), cameras and their groups, losses, settings, timings, warnings; ``summary``
     says it in a few numbers (``heldout``: mean Sampson px of the held-out pairs, input and output;
-    ``regrouped``: the physical cameras the output shares). ``result``, ``sim`` and ``norm`` are
+    ``regrouped``: the physical cameras the output shares; ``noise``: how precisely the output's
+    own tracks fix its poses, :func:`colporf.features.evidence.own_noise`, None where not run). ``result``, ``sim`` and ``norm`` are
     the joint optimisation's (its losses, the Sim(3) back to the start's frame, the scene's
     normalisation), ``None`` where it did not run; ``num_pairs``: the verified pairs of the
     database the stages used."""
@@ -143,7 +148,8 @@ def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolma
                     "stages_kept": [k for k, v in stages.items() if k != "input" and v.get("kept")],
                     "heldout_sampson_px": heldout, "cameras_regrouped": regrouped,
                     "not_run_for_time": [k for k, v in stages.items() if v.get("decided_by") == NOT_RUN_FOR_TIME],
-                    "num_frames": len({rec.images[i].frame_id for i in ids}), "rigs": describe_rigs(rec, final)},
+                    "num_frames": len({rec.images[i].frame_id for i in ids}), "rigs": describe_rigs(rec, final),
+                    "own_noise": noise},
         "stages": stages,
         "feature_rounds": feat.log,
         "warnings": warnings,

@@ -81,6 +81,9 @@ def test_report_is_complete(default_refine: dict):
     refit = report["stages"].get("refit_all_pairs")  # the decided feature stage, fitted again on every pair
     assert refit["kept"] and refit["pairs_added"] == held["pairs"] and out_px["refit_on_all_pairs"]
     assert summary["not_run_for_time"] == []  # the bundled scene is far inside the time budget
+    noise = summary["own_noise"]  # the output's two halves of points apart: about twice its own noise
+    assert 0 < noise["noise_deg"] < 0.05 and noise["halves_apart_deg"] == pytest.approx(2 * noise["noise_deg"])
+    assert f"own noise about {noise['noise_deg']:.3f} deg" in summary["line"]
 
 
 
@@ -110,13 +113,14 @@ def test_a_spent_time_budget_leaves_out_the_optional_steps_and_says_so(perturbed
     assert result.exit_code == 0, result.stderr
     report = json.loads((out / "report.json").read_text())
     summary, stages = report["summary"], report["stages"]
-    assert summary["not_run_for_time"] == ["keypoint_adjustment", "user_tracks", "refit_all_pairs"]
+    assert summary["not_run_for_time"] == ["keypoint_adjustment", "user_tracks", "refit_all_pairs", "own_noise"]
     for k in summary["not_run_for_time"]:
         assert stages[k]["decided_by"] == "not run: time budget" and not stages[k]["kept"]
         assert stages[k]["expected_s"] > 0 and stages[k]["at_s"] > 1
     assert summary["stages_kept"] == ["feature_stage"] and not summary["heldout_sampson_px"]["refit_on_all_pairs"]
     assert summary["line"].endswith("; not run for the time budget: keypoint adjustment, feature stage on the"
-                                    " database's own matches, refit on all pairs")
+                                    " database's own matches, refit on all pairs, the own-noise check")
+    assert summary["own_noise"] is None
     assert summary["line"] in result.output
     before, after = evaluate(perturbed_project / "sparse" / "0"), evaluate(out)
     print(f"rotation error {before['rotation_deg']['mean']:.4f} -> {after['rotation_deg']['mean']:.4f} deg")

@@ -17,7 +17,8 @@ from colporf.colmap.workspace import (build_workspace, registered_ids, split_hel
 from colporf.colmap.writer import triangulate
 from colporf.config import RefineConfig
 from colporf.evaluate import evaluate, perturb
-from colporf.features.evidence import Evidence, evidence, heldout_distances, significantly_lower
+from colporf.features.evidence import (Evidence, evidence, heldout_distances, own_noise, point_halves,
+                                       significantly_lower)
 from colporf.features.sift_ba import FeatureResult, adjust, bundle_adjust
 from colporf.refine import (USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, own_ka_must_gain, own_tracks_win,
                             refit_all_pairs, user_tracks_stage)
@@ -254,3 +255,25 @@ def test_where_the_input_is_kept_the_candidate_ranked_first_keeps_fewer_paramete
         stages: dict = {}
         chosen, first, _ = choose_feature_stage(ws, candidates, Evidence(0.5, 1000, 100), stages, Path("log"))
         assert chosen == "input" and first == ranked
+
+
+def test_own_noise_grows_as_the_evidence_shrinks(tmp_path: Path):
+    """The halves check (:func:`own_noise`): two random halves of the points, disjoint and together
+    all of them, each bundle-adjusted alone; with a tenth of the points the halves land further
+    apart than with all of them (the bundled SfM model, focal length and principal point freed)."""
+    rec = read_model(BUNDLED / "sparse" / "0")
+    a, b = point_halves(rec)
+    assert not set(a.points3D) & set(b.points3D) and set(a.points3D) | set(b.points3D) == set(rec.points3D)
+    assert abs(a.num_points3D() - b.num_points3D()) <= 1 and set(point_halves(rec)[0].points3D) == set(a.points3D)
+    few = pycolmap.Reconstruction(rec)
+    for pid in [p for k, p in enumerate(sorted(few.points3D)) if k % 10]:
+        few.delete_point3D(pid)
+    noise = {}
+    for name, model in (("all", rec), ("a tenth", few)):
+        groups = physical_groups(model, registered_ids(model), {})
+        for g in groups:
+            g.free = "focal-pp"
+        noise[name] = own_noise(model, groups, 1, tmp_path / "log")
+    print({k: round(v["halves_apart_deg"], 4) for k, v in noise.items()}, rec.num_points3D(), few.num_points3D())
+    assert noise["all"]["points"] == rec.num_points3D() and noise["a tenth"]["points"] == few.num_points3D()
+    assert 0 < noise["all"]["halves_apart_deg"] < 0.5 * noise["a tenth"]["halves_apart_deg"]

@@ -14,6 +14,7 @@ triangulator moves a handful of observations across its 4 px filter whatever the
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -21,11 +22,12 @@ import numpy as np
 import pycolmap
 import torch
 
-from ..colmap.cameras import checked_unprojection
+from ..colmap.cameras import CameraGroup, checked_unprojection
 from ..colmap.workspace import HeldOutPair, Workspace
 from ..colmap.writer import triangulate
-from ..geometry import sampson_sq, skew
+from ..geometry import rotation_angle_deg, sampson_sq, skew
 from ..profiling import step
+from .sift_ba import bundle_adjust
 
 HELDOUT_CAP = 4.0  # px: Sampson distances are capped here (COLMAP's RANSAC threshold), so the few
 # wrong matches a verified pair still holds weigh the same under every candidate
@@ -102,3 +104,32 @@ def significantly_lower(new: np.ndarray, old: np.ndarray, z: float = HELDOUT_Z) 
     if len(diff) < 2:
         return False
     return bool(diff.mean() < -z * diff.std(ddof=1) / np.sqrt(len(diff)))
+
+
+def point_halves(rec: pycolmap.Reconstruction, seed: int = 0) -> tuple[pycolmap.Reconstruction, ...]:
+    """``rec`` twice, each with one of two random halves of its points (the same halves for the same seed)."""
+    ids = np.random.default_rng(seed).permutation(sorted(rec.points3D))
+    parts = []
+    for drop in (ids[len(ids) // 2:], ids[: len(ids) // 2]):
+        part = pycolmap.Reconstruction(rec)
+        for pid in drop.tolist():
+            part.delete_point3D(pid)
+        parts.append(part)
+    return tuple(parts)
+
+
+@step("own noise")
+def own_noise(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int, log: Path,
+              seed: int = 0) -> dict:
+    """How precisely ``rec``'s own tracks fix its poses, without ground truth: its points in two
+    random halves (:func:`point_halves`), each bundle-adjusted alone as the feature stage would
+    (``groups``: cameras shared and freed alike), and the mean rotation between the two. Each half
+    has half the evidence, so the two differ by about twice the whole's own noise. Errors both
+    halves share (a wrong camera model, a biased calibration) do not show: the figure bounds the
+    error from below. On the plain scene (1700 observations) the halves land 0.3-1.4 deg apart,
+    on DTU scan65 0.02-0.07 (docs/measurements.md)."""
+    a, b = (bundle_adjust(part, copy.deepcopy(groups), threads, log) for part in point_halves(rec, seed))
+    ids = sorted(i for i, im in rec.images.items() if im.has_pose)
+    R = [np.stack([m.images[i].cam_from_world().rotation.matrix() for i in ids]) for m in (a, b)]
+    apart = float(rotation_angle_deg(*R).mean())
+    return {"halves_apart_deg": apart, "noise_deg": apart / 2, "points": rec.num_points3D(), "seed": seed}
