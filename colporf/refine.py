@@ -110,9 +110,10 @@ CANDIDATES = {"feature_stage": "physical", "feature_stage_cameras_apart": "apart
 
 # What an optional step is expected to take, in units of the first candidate's bundle adjustment rounds
 # (Clock.unit). Measured, per unit: the bundled scene (4.5 s) KA and its BA 2.0, the database's own tracks
-# with KA 3.1, the refit 2.4; tank at 4000x3000 (57 s) 1.5 and 1.2; another camera layout repeats the unit
+# with KA 3.1, the refit 2.4, the own noise 0.4; tank at 4000x3000 (57 s) 1.5 and 1.2; another camera layout
+# repeats the unit
 STEP_UNITS = {"feature_stage_cameras_apart": 1.0, "feature_stage_own_intrinsics": 1.0, "keypoint_adjustment": 2.0,
-              USER_TRACKS: 3.0, "refit_all_pairs": 3.0, "own_noise": 1.0}
+              USER_TRACKS: 3.0, "refit_all_pairs": 3.0, "own_noise": 0.5}
 
 
 @dataclasses.dataclass
@@ -694,10 +695,15 @@ def _refine(conf: RefineConfig, rec: pycolmap.Reconstruction, fmt: str, images_d
     noise = None
     if final.num_points3D() >= 2 and clock.allows("own_noise", stages):
         t = time.perf_counter()
-        noise = own_noise(final, feat.groups, conf.features.threads, log)
+        try:
+            noise = own_noise(final, feat.groups, conf.features.threads, log)
+            logger.info("own noise: the output's points in two random halves, each bundle-adjusted alone, land %.4f"
+                        " deg apart (the whole's own noise about %.4f deg)", noise["halves_apart_deg"],
+                        noise["noise_deg"])
+        except (ColporfError, RuntimeError, ValueError) as e:  # a check of the written model must not fail the run
+            stages["own_noise"] = {"kept": False, "decided_by": "error", "error": str(e)}
+            logger.warning("own noise not measured: %s", e)
         timings["own_noise"] = time.perf_counter() - t
-        logger.info("own noise: the output's points in two random halves, each bundle-adjusted alone, land %.4f deg"
-                    " apart (the whole's own noise about %.4f deg)", noise["halves_apart_deg"], noise["noise_deg"])
     out = run.staging
     (final.write_binary if fmt == "bin" else final.write_text)(str(out))
     # the cameras decided before any refit (the refit has seen the held-out pairs), as the joint gate scored them

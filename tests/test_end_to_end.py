@@ -153,6 +153,26 @@ def test_intrinsics_none_keeps_camera_parameters(perturbed_project: Path, tmp_pa
     assert joint["kept"] != bool(refit and refit["kept"])  # a kept joint stage is not refitted; else the refit is
 
 
+def test_a_failed_own_noise_check_leaves_the_run_whole(perturbed_project: Path, tmp_path: Path, monkeypatch):
+    """The own-noise check runs on the written model; where it fails, the run still ends with the
+    model and says why in the report (no feature stage, no joint stage: the check alone matters)."""
+    import colporf.refine as cref
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("BundleAdjuster: no residuals")
+
+    monkeypatch.setattr(cref, "own_noise", fails)
+    out = tmp_path / "out"
+    result = run_cli("refine", perturbed_project / "sparse" / "0", perturbed_project / "images", "-o", out,
+                     "--iters", "0", "--no-feature-stage", "-q")
+    assert result.exit_code == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["summary"]["own_noise"] is None and "own noise" not in report["summary"]["line"]
+    assert report["stages"]["own_noise"] == {"kept": False, "decided_by": "error",
+                                             "error": "BundleAdjuster: no residuals"}
+    assert pycolmap.Reconstruction(str(out)).num_points3D() > 1000
+
+
 def test_text_model_in_text_model_out(perturbed_project: Path, tmp_path: Path):
     text = tmp_path / "project" / "sparse" / "0"
     text.mkdir(parents=True)
