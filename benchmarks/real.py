@@ -152,23 +152,24 @@ def main(captures: str, out_root: Path, overrides: tuple[str, ...], quick: bool,
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "stages"}, indent=1), flush=True)
     print("\n| capture | exit | wall | peak RSS | held-out px in -> out | change | removed pairs px in -> out |"
-          " rot change mean / max deg | stages kept | cameras regrouped |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " rot change mean / max deg | own noise deg | stages kept | cameras regrouped |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if r["exit"] != 0:
             print(f"| {r['capture']} | {r['exit']} | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | failed: "
-                  f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | | |")
+                  f"{r['stderr'].splitlines()[-1] if r['stderr'] else ''} | | | | | | |")
             continue
         s, rc = r["summary"], r["rotation_change_deg"]
         held = s["heldout_sampson_px"]
         groups = ", ".join(f"{len(g['camera_ids'])} as one ({len(g['turned'])} turned)"
                            for g in s["cameras_regrouped"]) or "-"
+        noise = f"{s['own_noise']['noise_deg']:.3f}" if s.get("own_noise") else "-"
         rem = r.get("removed_pairs")
         rem = (f"{rem['input']:.4f} -> {rem['output']:.4f} ({rem['change_percent']:+.1f} %, {rem['pairs']} pairs)"
                if rem else "-")
         print(f"| {r['capture']} | 0 | {r['wall_s']:.0f} s | {r['peak_rss_gib']:.2f} GiB | {held['input']:.4f} ->"
               f" {held['output']:.4f} | {held['change_percent']:+.1f} % | {rem} | {rc['mean']:.3f} / {rc['max']:.3f} |"
-              f" {', '.join(s['stages_kept']) or 'none'} | {groups} |")
+              f" {noise} | {', '.join(s['stages_kept']) or 'none'} | {groups} |")
     print("\n| capture | stage | held-out px | reproj px | observations | kept |")
     print("|---|---|---|---|---|---|")
     for r in rows:

@@ -163,6 +163,7 @@ def test_real_benchmark_quick_mode_prints_the_summary(tmp_path: Path):
     rows = json.loads((tmp_path / "real.json").read_text())
     assert rows[0]["exit"] == 0 and rows[0]["summary"]["heldout_sampson_px"]["output"] is not None
     assert "| bundled | 0 |" in done.stdout and f"bundled: {rows[0]['summary']['line']}" in done.stdout
+    assert f" | {rows[0]['summary']['own_noise']['noise_deg']:.3f} | feature_stage" in done.stdout  # its column
     removed = rows[0]["removed_pairs"]
     _, pairs = read_db(BUNDLED / "database.db")
     _, kept = read_db(tmp_path / "bundled-removed" / "database.db")
