@@ -23,7 +23,7 @@ import pycolmap
 import torch
 
 from ..colmap.cameras import CameraGroup, checked_unprojection
-from ..colmap.workspace import HeldOutPair, Workspace
+from ..colmap.workspace import HeldOutPair, Workspace, registered_ids
 from ..colmap.writer import triangulate
 from ..geometry import rotation_angle_deg, sampson_sq, skew
 from ..profiling import step
@@ -129,7 +129,7 @@ def own_noise(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: 
     error from below. On the plain scene (1700 observations) the halves land 0.3-1.4 deg apart,
     on DTU scan65 0.02-0.07 (docs/measurements.md)."""
     a, b = (bundle_adjust(part, copy.deepcopy(groups), threads, log) for part in point_halves(rec, seed))
-    ids = sorted(i for i, im in rec.images.items() if im.has_pose)
+    ids = registered_ids(rec)
     R = [np.stack([m.images[i].cam_from_world().rotation.matrix() for i in ids]) for m in (a, b)]
     apart = float(rotation_angle_deg(*R).mean())
     return {"halves_apart_deg": apart, "noise_deg": apart / 2, "points": rec.num_points3D(), "seed": seed}
