@@ -50,9 +50,10 @@ def start_params(cam: pycolmap.Camera, model: str) -> list[float]:
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, focal: bool = True, pp: bool = True, extra: bool = True,
-                  loss: str = "CAUCHY", threads: int = -1) -> pycolmap.Reconstruction:
-    """A BA of a copy of ``rec`` to convergence: poses, points and what is freed; Cauchy loss (the
-    feature stage's) unless ``loss`` names another pycolmap.LossFunctionType (TRIVIAL: squared)."""
+                  loss: str = "CAUCHY", threads: int = -1, poses: bool = True) -> pycolmap.Reconstruction:
+    """A BA of a copy of ``rec`` to convergence: poses (unless ``poses`` is False: every one held),
+    points and what is freed; Cauchy loss (the feature stage's) unless ``loss`` names another
+    pycolmap.LossFunctionType (TRIVIAL: squared)."""
     out = pycolmap.Reconstruction(rec)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length, opts.refine_principal_point, opts.refine_extra_params = focal, pp, extra
@@ -63,7 +64,11 @@ def bundle_adjust(rec: pycolmap.Reconstruction, focal: bool = True, pp: bool = T
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in out.reg_image_ids():
         config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    if poses:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    else:
+        for frame_id in out.reg_frame_ids():
+            config.set_constant_rig_from_world_pose(frame_id)
     pycolmap.create_default_bundle_adjuster(opts, config, out).solve()
     out.update_point_3d_errors()
     return out

@@ -36,7 +36,9 @@ table puts colporf's U against the best freed BA and its K against the best give
 What the calibration is worth as the judge: every model's cameras (the calibration's, the SfM's, the plain BAs',
 colporf's rows') scored on every verified match by their Sampson distance, no points fitted. On the stand-in
 (exact poses) the truth scores lowest and the fitted models 0.1-1.1 % above it; a reference that scores above
-the fitted models disagrees with the images by more than fitting explains. Then the first colporf row's points
+the fitted models disagrees with the images by more than fitting explains. Whether its poses or only its camera
+do: the calibration's poses held and a camera (RADIAL, PINHOLE fx fy, OPENCV) refitted to them on the first
+colporf row's points; for scale, that row's own poses with every camera turned 0.02 deg the same way. Then its points
 in two random halves, each bundle-adjusted alone: how far apart two estimates from halves of the evidence land.
 """
 
@@ -59,8 +61,8 @@ import pycolmap
 from colporf import ColporfError
 from colporf.colmap.colmap_io import read_matches, read_model
 from colporf.colmap.workspace import HeldOutPair
-from colporf.colmap.writer import triangulate, updated_model
-from colporf.evaluate import evaluate
+from colporf.colmap.writer import align_centres, triangulate, updated_model
+from colporf.evaluate import evaluate, perturb
 from colporf.features.evidence import heldout_distances, point_halves
 from camera_models import bundle_adjust, start_params, with_model
 from scenes import BUNDLED, DTU, DTU_FULL, make_scene
@@ -96,6 +98,8 @@ ABLATION = ("P1", "P2", "P3", "P4")
 QUICK_ROWS = ("U", "K", "P4", "P1")
 SHORT_ITERS = 500  # the default budget; 4 rows x (~0.24 s/iter at 1 torch thread + ~40 s feature stage for U, K)
 QUICK_ITERS = 20
+REFITS = {"RADIAL": "RADIAL", "PINHOLE": "PINHOLE fx fy", "OPENCV": "OPENCV"}  # cameras fitted to the calibration's poses
+TURN_DEG = 0.02  # the scale of the check against the images: what a turn this small of every camera costs
 
 
 def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -284,6 +288,22 @@ def halves(rec: pycolmap.Reconstruction, gt_rec: pycolmap.Reconstruction, seed: 
     parts = [bundle_adjust(part, threads=1) for part in point_halves(rec, seed)]
     return {"half_vs_half_deg": evaluate(parts[0], parts[1])["rotation_deg"]["mean"],
             "halves_vs_calibration_deg": [evaluate(p, gt_rec)["rotation_deg"]["mean"] for p in parts]}
+
+
+def held_poses(rec: pycolmap.Reconstruction, poses: pycolmap.Reconstruction, model: str) -> pycolmap.Reconstruction:
+    """``rec``'s points and tracks with ``poses``' camera poses put in and held (by image name, ``rec``
+    first moved onto them by its centres) and one ``model`` camera refitted to them by a BA, started
+    from ``rec``'s: the best those poses can explain the images with some camera."""
+    names = {im.name: im for im in poses.images.values() if im.has_pose}
+    ids = [i for i in rec.reg_image_ids() if rec.images[i].name in names]
+    out = pycolmap.Reconstruction(rec)
+    out.transform(align_centres(np.array([rec.images[i].projection_center() for i in ids]),
+                                np.array([names[rec.images[i].name].projection_center() for i in ids]), robust=False))
+    for i in ids:
+        image = out.images[i]
+        out.frames[image.frame_id].set_cam_from_world(image.camera_id, names[image.name].cam_from_world())
+    cam = rec.cameras[next(iter(rec.cameras))]
+    return bundle_adjust(with_model(out, model, start_params(cam, model)), threads=1, poses=False)
 
 
 def sampson_check(db_path: Path, gt_rec: pycolmap.Reconstruction, gt: Cameras, shifts: np.ndarray) -> dict:
@@ -547,6 +567,11 @@ def main(work: Path | None, full: bool, rows_arg: str | None, iters: int | None,
     outputs = {"calibration": gt_rec, **{k: rec for k, (_, rec, _) in models.items() if k != "linear init"},
                **{f"colporf {r['row']}": read_model(run_dir(work, r["row"], iters)) for r in records}}
     t1 = time.perf_counter()
+    source = f"colporf {records[0]['row']}" if records else "SfM"  # whose points and camera the refits start from
+    outputs.update({f"the calibration's poses held, {label} refitted": held_poses(outputs[source], gt_rec, model)
+                    for model, label in REFITS.items()})
+    outputs[f"{source}, every camera turned {TURN_DEG} deg, RADIAL refitted (the scale)"] = held_poses(
+        outputs[source], perturb(outputs[source], TURN_DEG, 0.0, seed=0), "RADIAL")
     images_say, num_images, num_matches = against_the_images(work / "database.db", outputs)
     ref = images_say["calibration"]
     click.echo(f"\nthe calibration against the images ({time.perf_counter() - t1:.1f} s): mean Sampson distance of"
