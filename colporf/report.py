@@ -93,6 +93,9 @@ def summary_line(summary: dict) -> str:
     timed_out = f"; not run for the time budget: {', '.join(STAGE_NAMES.get(k, k) for k in skipped)}" if skipped else ""
     noise = summary.get("own_noise")
     noise_txt = f"; own noise about {noise['noise_deg']:.3f} deg" if noise else ""
+    if noise and noise["principal_point_noise_px"] is not None:
+        noise_txt += (f" (principal point {noise['principal_point_noise_px']:.2f} px, focal length"
+                      f" {noise['focal_noise_pct']:.2f} %)")
     return (f"kept: {kept}; {held_txt}; rotation change mean {summary['mean_rotation_change_deg']:.3f} / max"
             f" {summary['max_rotation_change_deg']:.3f} deg{noise_txt}{regroup}{timed_out}")
 

@@ -84,6 +84,8 @@ def test_report_is_complete(default_refine: dict):
     noise = summary["own_noise"]  # the output's two halves of points apart: about twice its own noise
     assert 0 < noise["noise_deg"] < 0.05 and noise["halves_apart_deg"] == pytest.approx(2 * noise["noise_deg"])
     assert f"own noise about {noise['noise_deg']:.3f} deg" in summary["line"]
+    assert 0 < noise["principal_point_noise_px"] < 0.5 and 0 < noise["focal_noise_pct"] < 0.1  # its camera, freed
+    assert f"principal point {noise['principal_point_noise_px']:.2f} px" in summary["line"]
 
 
 

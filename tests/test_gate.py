@@ -259,8 +259,9 @@ def test_where_the_input_is_kept_the_candidate_ranked_first_keeps_fewer_paramete
 
 def test_own_noise_grows_as_the_evidence_shrinks(tmp_path: Path):
     """The halves check (:func:`own_noise`): two random halves of the points, disjoint and together
-    all of them, each bundle-adjusted alone; with a tenth of the points the halves land further
-    apart than with all of them (the bundled SfM model, focal length and principal point freed)."""
+    all of them, each bundle-adjusted alone; with a tenth of the points the halves' rotations,
+    principal points and focal lengths land further apart than with all of them (the bundled SfM
+    model, focal length and principal point freed); a held camera reports none."""
     rec = read_model(BUNDLED / "sparse" / "0")
     a, b = point_halves(rec)
     assert not set(a.points3D) & set(b.points3D) and set(a.points3D) | set(b.points3D) == set(rec.points3D)
@@ -274,6 +275,12 @@ def test_own_noise_grows_as_the_evidence_shrinks(tmp_path: Path):
         for g in groups:
             g.free = "focal-pp"
         noise[name] = own_noise(model, groups, 1, tmp_path / "log")
-    print({k: round(v["halves_apart_deg"], 4) for k, v in noise.items()}, rec.num_points3D(), few.num_points3D())
+    print({k: {f: round(v[f], 4) for f in ("halves_apart_deg", "principal_point_noise_px", "focal_noise_pct")}
+           for k, v in noise.items()}, rec.num_points3D(), few.num_points3D())
     assert noise["all"]["points"] == rec.num_points3D() and noise["a tenth"]["points"] == few.num_points3D()
-    assert 0 < noise["all"]["halves_apart_deg"] < 0.5 * noise["a tenth"]["halves_apart_deg"]
+    for figure in ("halves_apart_deg", "principal_point_noise_px", "focal_noise_pct"):
+        assert 0 < noise["all"][figure] < 0.5 * noise["a tenth"][figure], figure
+    for g in groups:
+        g.free = "none"  # a camera held: nothing of it to report
+    held = own_noise(few, groups, 1, tmp_path / "log")
+    assert held["principal_point_noise_px"] is None and held["focal_noise_pct"] is None

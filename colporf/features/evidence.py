@@ -121,15 +121,24 @@ def point_halves(rec: pycolmap.Reconstruction, seed: int = 0) -> tuple[pycolmap.
 @step("own noise")
 def own_noise(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: int, log: Path,
               seed: int = 0) -> dict:
-    """How precisely ``rec``'s own tracks fix its poses, without ground truth: its points in two
-    random halves (:func:`point_halves`), each bundle-adjusted alone as the feature stage would
-    (``groups``: cameras shared and freed alike), and the mean rotation between the two. Each half
-    has half the evidence, so the two differ by about twice the whole's own noise. Errors both
-    halves share (a wrong camera model, a biased calibration) do not show: the figure bounds the
-    error from below. On the plain scene (1700 observations) the halves land 0.3-1.4 deg apart,
-    on DTU scan65 0.02-0.07 (docs/measurements.md)."""
+    """How precisely ``rec``'s own tracks fix its poses and freed cameras, without ground truth: its
+    points in two random halves (:func:`point_halves`), each bundle-adjusted alone as the feature
+    stage would (``groups``: cameras shared and freed alike), and the mean rotation between the two.
+    Each half has half the evidence, so the two differ by about twice the whole's own noise. Errors
+    both halves share (a wrong camera model, a biased calibration) do not show: the figure bounds
+    the error from below. On the plain scene (1700 observations) the halves land 0.3-1.4 deg apart,
+    on DTU scan65 0.02-0.07 (docs/measurements.md). The freed cameras' principal points and focal
+    lengths are compared the same way (mean over the freed groups; None where none is freed): a
+    principal point the tracks fix only loosely turns the rotations with it (tank: halves 17 px
+    apart)."""
     a, b = (bundle_adjust(part, copy.deepcopy(groups), threads, log) for part in point_halves(rec, seed))
     ids = registered_ids(rec)
     R = [np.stack([m.images[i].cam_from_world().rotation.matrix() for i in ids]) for m in (a, b)]
     apart = float(rotation_angle_deg(*R).mean())
-    return {"halves_apart_deg": apart, "noise_deg": apart / 2, "points": rec.num_points3D(), "seed": seed}
+    freed = [(a.cameras[g.camera_ids[0]], b.cameras[g.camera_ids[0]]) for g in groups if g.free != "none"]
+    pp = [np.hypot(ca.principal_point_x - cb.principal_point_x, ca.principal_point_y - cb.principal_point_y)
+          for ca, cb in freed]
+    focal = [100 * abs(ca.mean_focal_length() / cb.mean_focal_length() - 1) for ca, cb in freed]
+    return {"halves_apart_deg": apart, "noise_deg": apart / 2, "points": rec.num_points3D(), "seed": seed,
+            "principal_point_noise_px": float(np.mean(pp)) / 2 if freed else None,
+            "focal_noise_pct": float(np.mean(focal)) / 2 if freed else None}
