@@ -23,6 +23,20 @@ FOCAL_FLAG = 0.05  # relative focal change reported as large
 PP_FLAG = 0.02  # principal point shift, fraction of the shorter side
 ROTATION_FLAG_DEG = 2.0  # per-image rotation change reported as large (inputs are expected ~1 deg off)
 MAX_IMAGE_FLAGS = 10  # beyond this many large per-image changes, one line says how many
+LOOSE_PP_DEG = 0.1  # the principal point's own noise, as the rotation it is worth, beyond which the report warns
+
+
+def loose_camera(noise: dict | None) -> list[str]:
+    """A warning where the tracks fix the freed principal point only loosely (its own noise worth
+    more than ``LOOSE_PP_DEG`` of rotation): the rotations trade against it, so they are uncertain
+    with it, and only a calibrated camera removes that. The plain scene (faint texture, 1700
+    observations): 3.2 px, 0.31 deg; 0.195 deg off the truth freed, 0.12 with the true camera
+    given. DTU scan65 and the bundled scene stay below 0.04 deg."""
+    if not noise or noise["principal_point_noise_deg"] is None or noise["principal_point_noise_deg"] <= LOOSE_PP_DEG:
+        return []
+    return [f"the tracks fix the principal point only to about {noise['principal_point_noise_px']:.1f} px (own noise,"
+            f" worth {noise['principal_point_noise_deg']:.2f} deg of rotation): the rotations are as uncertain with"
+            " it; a calibrated camera in the model, kept with --refine-intrinsics none, removes that"]
 
 
 def _poses(rec: pycolmap.Reconstruction, image_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -130,6 +144,9 @@ def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolma
     warnings = large_changes(rec, final, ids, rot, regrouped)
     for w in warnings:
         logger.warning("large change: %s", w)
+    for w in loose_camera(noise):
+        logger.warning(w)
+        warnings.append(w)
     history = result.history if result is not None else []
     last = history[-1] if history else {}
     train_s = result.seconds if result is not None else 0.0

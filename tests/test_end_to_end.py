@@ -86,6 +86,7 @@ def test_report_is_complete(default_refine: dict):
     assert f"own noise about {noise['noise_deg']:.3f} deg" in summary["line"]
     assert 0 < noise["principal_point_noise_px"] < 0.5 and 0 < noise["focal_noise_pct"] < 0.1  # its camera, freed
     assert f"principal point {noise['principal_point_noise_px']:.2f} px" in summary["line"]
+    assert noise["principal_point_noise_deg"] < 0.1 and not any("principal point only" in w for w in report["warnings"])
 
 
 

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import pycolmap
 
 from colporf.colmap.cameras import physical_groups
@@ -22,6 +23,7 @@ from colporf.features.evidence import (Evidence, evidence, heldout_distances, ow
 from colporf.features.sift_ba import FeatureResult, adjust, bundle_adjust
 from colporf.refine import (USER_TRACKS, Clock, choose_feature_stage, keypoint_gate, own_ka_must_gain, own_tracks_win,
                             refit_all_pairs, user_tracks_stage)
+from colporf.report import LOOSE_PP_DEG, loose_camera
 
 from conftest import BUNDLED
 
@@ -278,9 +280,24 @@ def test_own_noise_grows_as_the_evidence_shrinks(tmp_path: Path):
     print({k: {f: round(v[f], 4) for f in ("halves_apart_deg", "principal_point_noise_px", "focal_noise_pct")}
            for k, v in noise.items()}, rec.num_points3D(), few.num_points3D())
     assert noise["all"]["points"] == rec.num_points3D() and noise["a tenth"]["points"] == few.num_points3D()
-    for figure in ("halves_apart_deg", "principal_point_noise_px", "focal_noise_pct"):
+    for figure in ("halves_apart_deg", "principal_point_noise_px", "principal_point_noise_deg", "focal_noise_pct"):
         assert 0 < noise["all"][figure] < 0.5 * noise["a tenth"][figure], figure
+    f = rec.cameras[next(iter(rec.cameras))].mean_focal_length()
+    assert noise["all"]["principal_point_noise_deg"] == pytest.approx(
+        np.degrees(np.arctan(noise["all"]["principal_point_noise_px"] / f)), rel=0.01)
     for g in groups:
         g.free = "none"  # a camera held: nothing of it to report
     held = own_noise(few, groups, 1, tmp_path / "log")
     assert held["principal_point_noise_px"] is None and held["focal_noise_pct"] is None
+
+
+def test_a_loose_principal_point_is_warned_of():
+    """The report warns where the own noise of the freed principal point is worth more than
+    ``LOOSE_PP_DEG`` of rotation (the plain scene: 3.2 px, 0.31 deg), and says what removes it;
+    not where it is tight, where no camera was freed or where the check did not run."""
+    noise = {"principal_point_noise_px": 3.2, "principal_point_noise_deg": 0.31}
+    (warning,) = loose_camera(noise)
+    assert "3.2 px" in warning and "0.31 deg" in warning and "--refine-intrinsics none" in warning
+    assert loose_camera({**noise, "principal_point_noise_deg": LOOSE_PP_DEG}) == []
+    assert loose_camera({"principal_point_noise_px": None, "principal_point_noise_deg": None}) == []
+    assert loose_camera(None) == []

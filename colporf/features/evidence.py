@@ -128,17 +128,20 @@ def own_noise(rec: pycolmap.Reconstruction, groups: list[CameraGroup], threads: 
     both halves share (a wrong camera model, a biased calibration) do not show: the figure bounds
     the error from below. On the plain scene (1700 observations) the halves land 0.3-1.4 deg apart,
     on DTU scan65 0.02-0.07 (docs/measurements.md). The freed cameras' principal points and focal
-    lengths are compared the same way (mean over the freed groups; None where none is freed): a
-    principal point the tracks fix only loosely turns the rotations with it (tank: halves 17 px
-    apart)."""
+    lengths are compared the same way (mean over the freed groups; None where none is freed), the
+    principal point also as the rotation it is worth at the focal length: one the tracks fix only
+    loosely turns the rotations with it (tank: halves 17 px apart, 0.68 deg)."""
     a, b = (bundle_adjust(part, copy.deepcopy(groups), threads, log) for part in point_halves(rec, seed))
     ids = registered_ids(rec)
     R = [np.stack([m.images[i].cam_from_world().rotation.matrix() for i in ids]) for m in (a, b)]
     apart = float(rotation_angle_deg(*R).mean())
     freed = [(a.cameras[g.camera_ids[0]], b.cameras[g.camera_ids[0]]) for g in groups if g.free != "none"]
-    pp = [np.hypot(ca.principal_point_x - cb.principal_point_x, ca.principal_point_y - cb.principal_point_y)
-          for ca, cb in freed]
-    focal = [100 * abs(ca.mean_focal_length() / cb.mean_focal_length() - 1) for ca, cb in freed]
+    pp = np.array([np.hypot(ca.principal_point_x - cb.principal_point_x, ca.principal_point_y - cb.principal_point_y)
+                   for ca, cb in freed]) / 2
+    f = np.array([(ca.mean_focal_length() + cb.mean_focal_length()) / 2 for ca, cb in freed])
+    focal = [100 * abs(ca.mean_focal_length() / cb.mean_focal_length() - 1) / 2 for ca, cb in freed]
     return {"halves_apart_deg": apart, "noise_deg": apart / 2, "points": rec.num_points3D(), "seed": seed,
-            "principal_point_noise_px": float(np.mean(pp)) / 2 if freed else None,
-            "focal_noise_pct": float(np.mean(focal)) / 2 if freed else None}
+            "principal_point_noise_px": float(pp.mean()) if freed else None,
+            # the rotation a principal point shift of that size is worth
+            "principal_point_noise_deg": float(np.degrees(np.arctan(pp / f)).mean()) if freed else None,
+            "focal_noise_pct": float(np.mean(focal)) if freed else None}
