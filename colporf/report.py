@@ -118,15 +118,15 @@ def make_report(conf: RefineConfig, ids: list[int], num_pairs: int, rec: pycolma
                 start: pycolmap.Reconstruction, final: pycolmap.Reconstruction, result: TrainResult | None,
                 sim: pycolmap.Sim3d | None, norm: Normalisation | None, feat: FeatureResult, stages: dict,
                 timings: dict, device: torch.device, heldout: dict, regrouped: list[dict],
-                noise: dict | None = None) -> dict:
+                noise: dict | None) -> dict:
     """Everything a person needs to check a run: what each stage changed and whether it was kept
     (with its evidence), cameras and their groups, losses, settings, timings, warnings; ``summary``
     says it in a few numbers (``heldout``: mean Sampson px of the held-out pairs, input and output;
     ``regrouped``: the physical cameras the output shares; ``noise``: how precisely the output's
     own tracks fix its poses, :func:`colporf.features.evidence.own_noise`, None where not run).
-    ``result``, ``sim`` and ``norm`` are the joint optimisation's (its losses, the Sim(3) back to the start's frame, the scene's
-    normalisation), ``None`` where it did not run; ``num_pairs``: the verified pairs of the
-    database the stages used."""
+    ``result``, ``sim`` and ``norm`` are the joint optimisation's (its losses, the Sim(3) back to
+    the start's frame, the scene's normalisation), ``None`` where it did not run; ``num_pairs``:
+    the verified pairs of the database the stages used."""
     (R_in, C_in), (R_st, _), (R_new, C_new) = _poses(rec, ids), _poses(start, ids), _poses(final, ids)
     rot, rot_feat = rotation_angle_deg(R_in, R_new), rotation_angle_deg(R_in, R_st)
     cen = np.linalg.norm(C_new - C_in, axis=1)
